@@ -1,0 +1,147 @@
+"""Force kernels: pair contacts, bonds, walls, and the per-particle gather.
+
+One launch of :func:`compute_forces` runs, as separate parallel phases,
+(1) every owned contact pair, (2) every intact bond, and (3) per particle the
+gather of its pair and bond contributions, its wall contacts, gravity,
+external load and local damping, followed by the second half-kick of
+velocity Verlet. No phase writes a float that another thread also writes.
+"""
+import taichi as ti
+
+from tdem.engine.bond import (MODE_INTACT, MODE_SEPARATION, MODE_SHEAR, MODE_TENSILE, bond_stresses,
+                              bond_update)
+from tdem.engine.contact import damping_beta, hertz_mindlin, rolling_torque
+
+
+@ti.kernel
+def compute_forces(s: ti.template(), dt_hist: float, dt_kick: float):
+    # (1) contact pairs, once per pair at its owner i
+    for i in range(s.N):
+        for k in range(s.own_off[i], s.own_off[i] + s.own_cnt[i]):
+            j = s.pair_j[k]
+            d = s.x[j] - s.x[i]
+            dist = d.norm()
+            delta = s.r[i] + s.r[j] - dist
+            if delta > 0.0 and dist > 0.0:
+                n = d / dist
+                v_rel = s.v[j] - s.v[i] + s.w[j].cross(-s.r[j] * n) - s.w[i].cross(s.r[i] * n)
+                mi = s.mat[i]
+                mj = s.mat[j]
+                r_star = s.r[i] * s.r[j] / (s.r[i] + s.r[j])
+                m_star = s.m[i] * s.m[j] / (s.m[i] + s.m[j])
+                f_i, h, fn = hertz_mindlin(n, delta, v_rel, s.hist[k], s.e_star[mi, mj], s.g_star[mi, mj],
+                                           r_star, m_star, s.beta[mi, mj], s.mu_s[mi, mj], dt_hist)
+                s.hist[k] = h
+                s.pair_f[k] = f_i
+                s.pair_ti[k] = (s.r[i] * n).cross(f_i) + rolling_torque(s.mu_r[mi, mj], fn, s.r[i], s.w[i])
+                s.pair_tj[k] = (-s.r[j] * n).cross(-f_i) + rolling_torque(s.mu_r[mi, mj], fn, s.r[j], s.w[j])
+            else:
+                s.hist[k] = ti.Vector([0.0, 0.0, 0.0])
+                s.pair_f[k] = ti.Vector([0.0, 0.0, 0.0])
+                s.pair_ti[k] = ti.Vector([0.0, 0.0, 0.0])
+                s.pair_tj[k] = ti.Vector([0.0, 0.0, 0.0])
+
+    # (2) parallel bonds
+    for b in range(s.n_bonds[None]):
+        if s.b_state[b] == MODE_INTACT:
+            i = s.b_i[b]
+            j = s.b_j[b]
+            d = s.x[j] - s.x[i]
+            dist = d.norm()
+            n = d / dist
+            ci = n * (dist * s.r[i] / (s.r[i] + s.r[j]))
+            cj = -n * (dist * s.r[j] / (s.r[i] + s.r[j]))
+            v_rel = s.v[j] + s.w[j].cross(cj) - s.v[i] - s.w[i].cross(ci)
+            w_rel = s.w[j] - s.w[i]
+            w_mean_n = 0.5 * (s.w[i] + s.w[j]).dot(n)
+            rb = s.b_rb[b]
+            fn, ft, mn, mt = bond_update(s.b_n[b], n, v_rel, w_rel, w_mean_n, s.b_fn[b], s.b_ft[b],
+                                         s.b_mn[b], s.b_mt[b], s.b_kn[b], s.b_kt[b], rb, dt_hist)
+            s.b_fn[b] = fn
+            s.b_ft[b] = ft
+            s.b_mn[b] = mn
+            s.b_mt[b] = mt
+            s.b_n[b] = n
+            sigma, tau = bond_stresses(fn, ft, mn, mt, rb)
+            s.b_sig_ratio[b] = sigma / s.b_sigc[b]
+            s.b_tau_ratio[b] = tau / s.b_tauc[b]
+            mode = MODE_INTACT
+            if sigma > s.b_sigc[b]:
+                mode = MODE_TENSILE
+            elif tau > s.b_tauc[b]:
+                mode = MODE_SHEAR
+            elif s.break_on_separation[None] == 1 and dist > s.b_sep[b]:
+                mode = MODE_SEPARATION
+            if mode != MODE_INTACT:
+                s.b_state[b] = mode
+                s.b_time[b] = s.time[None]
+                s.b_f[b] = ti.Vector([0.0, 0.0, 0.0])
+                s.b_ti[b] = ti.Vector([0.0, 0.0, 0.0])
+                s.b_tj[b] = ti.Vector([0.0, 0.0, 0.0])
+            else:
+                # viscous damping of the bond springs (off unless b_damp > 0)
+                f_damp = ti.Vector([0.0, 0.0, 0.0])
+                if s.b_damp[b] > 0.0:
+                    area = 3.141592653589793 * rb * rb
+                    m_red = s.m[i] * s.m[j] / (s.m[i] + s.m[j])
+                    c_n = 2.0 * s.b_damp[b] * ti.sqrt(s.b_kn[b] * area * m_red)
+                    c_t = 2.0 * s.b_damp[b] * ti.sqrt(s.b_kt[b] * area * m_red)
+                    vn = v_rel.dot(n)
+                    f_damp = -c_n * vn * n - c_t * (v_rel - vn * n)
+                f_j = -fn * n + ft + f_damp
+                s.b_f[b] = -f_j
+                s.b_tj[b] = mn * n + mt + cj.cross(f_j)
+                s.b_ti[b] = -(mn * n + mt) + ci.cross(-f_j)
+
+    # (3) gather per particle, walls, body forces, second half-kick
+    for i in range(s.N):
+        f = s.m[i] * s.gravity[None] + s.f_ext[i]
+        t = ti.Vector([0.0, 0.0, 0.0])
+        for k in range(s.own_off[i], s.own_off[i] + s.own_cnt[i]):
+            f += s.pair_f[k]
+            t += s.pair_ti[k]
+        for q in range(s.dn_off[i], s.dn_off[i + 1]):
+            k = s.dn_pair[q]
+            f -= s.pair_f[k]
+            t += s.pair_tj[k]
+        for q in range(s.bond_off[i], s.bond_off[i + 1]):
+            ref = s.bond_ref[q]
+            b = ref // 2
+            if ref % 2 == 0:
+                f += s.b_f[b]
+                t += s.b_ti[b]
+            else:
+                f -= s.b_f[b]
+                t += s.b_tj[b]
+        for wi in range(s.n_walls):
+            # n points from the particle into the wall
+            n = -s.wn[wi]
+            gap = (s.x[i] - s.wp[wi]).dot(s.wn[wi])
+            delta = s.r[i] - gap
+            fw = ti.Vector([0.0, 0.0, 0.0])
+            if delta > 0.0:
+                mi = s.mat[i]
+                mw = s.wmat[wi]
+                v_rel = s.wv[wi] - s.v[i] - s.w[i].cross(s.r[i] * n)
+                fw, h, fn = hertz_mindlin(n, delta, v_rel, s.hw[i, wi], s.e_star[mi, mw], s.g_star[mi, mw],
+                                          s.r[i], s.m[i], s.beta[mi, mw], s.mu_s[mi, mw], dt_hist)
+                s.hw[i, wi] = h
+                t += (s.r[i] * n).cross(fw) + rolling_torque(s.mu_r[mi, mw], fn, s.r[i], s.w[i])
+                if s.w_touched[wi] == 0:
+                    s.w_touch_point[wi] = s.wp[wi]
+                    s.w_touched[wi] = 1
+            else:
+                s.hw[i, wi] = ti.Vector([0.0, 0.0, 0.0])
+            s.fw[i, wi] = fw
+            f += fw
+        alpha = s.local_damping[None]
+        if alpha > 0.0:
+            # PFC local damping: removes a share of the force that does work, no effect at rest
+            for c in ti.static(range(3)):
+                f[c] -= alpha * ti.abs(f[c]) * ti.math.sign(s.v[i][c])
+                t[c] -= alpha * ti.abs(t[c]) * ti.math.sign(s.w[i][c])
+        s.f[i] = f
+        s.t[i] = t
+        if s.kinematic[i] == 0:
+            s.v[i] += (dt_kick / s.m[i]) * f
+            s.w[i] += (dt_kick / s.inertia[i]) * t

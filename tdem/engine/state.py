@@ -1,0 +1,115 @@
+"""Taichi fields of one simulation (structure of arrays).
+
+Sizes are fixed at construction: particles N, walls W, materials K, pair
+capacity P (owned contact candidates), bond capacity B. Contact candidates
+are stored once per pair, at the pair's *owner* (the larger sphere, ties to
+the lower index), in a CSR table ``own_off/pair_j``; every particle also has a
+reverse table ``dn_off/dn_pair`` of the pairs it belongs to but does not own,
+so forces are gathered per particle with no float atomics.
+"""
+import taichi as ti
+
+vec3 = ti.types.vector(3, float)
+
+
+@ti.data_oriented
+class State:
+    def __init__(self, n_particles: int, n_walls: int, n_materials: int, pair_capacity: int,
+                 bond_capacity: int, hash_size: int):
+        N, W, K, P, B, H = n_particles, max(n_walls, 1), n_materials, pair_capacity, max(bond_capacity, 1), hash_size
+        self.N, self.W, self.n_walls, self.K, self.P, self.B, self.H = N, W, n_walls, K, P, B, H
+
+        # particles
+        self.x = ti.Vector.field(3, float, N)
+        self.v = ti.Vector.field(3, float, N)
+        self.w = ti.Vector.field(3, float, N)
+        self.f = ti.Vector.field(3, float, N)
+        self.t = ti.Vector.field(3, float, N)
+        self.f_ext = ti.Vector.field(3, float, N)
+        self.r = ti.field(float, N)
+        self.m = ti.field(float, N)
+        self.inertia = ti.field(float, N)
+        self.mat = ti.field(ti.i32, N)
+        self.kinematic = ti.field(ti.i32, N)   # 1: velocity prescribed, forces ignored
+        self.x_ref = ti.Vector.field(3, float, N)  # positions at the last neighbour build
+
+        # material-pair tables
+        self.e_star = ti.field(float, (K, K))
+        self.g_star = ti.field(float, (K, K))
+        self.beta = ti.field(float, (K, K))
+        self.mu_s = ti.field(float, (K, K))
+        self.mu_r = ti.field(float, (K, K))
+
+        # walls (infinite planes with prescribed velocity)
+        self.wp = ti.Vector.field(3, float, W)
+        self.wn = ti.Vector.field(3, float, W)
+        self.wv = ti.Vector.field(3, float, W)
+        self.wmat = ti.field(ti.i32, W)
+        self.w_touched = ti.field(ti.i32, W)
+        self.w_touch_point = ti.Vector.field(3, float, W)
+        self.fw = ti.Vector.field(3, float, (N, W))    # force on particle i from wall w
+        self.hw = ti.Vector.field(3, float, (N, W))    # tangential history against each wall
+
+        # cell hash
+        self.cell_of = ti.Vector.field(3, ti.i32, N)
+        self.reach = ti.field(ti.i32, N)               # cells searched in each direction
+        self.cell_count = ti.field(ti.i32, H)
+        self.cell_start = ti.field(ti.i32, H + 1)
+        self.cell_fill = ti.field(ti.i32, H)
+        self.cell_items = ti.field(ti.i32, N)
+
+        # owned pairs (CSR) and their state
+        self.own_cnt = ti.field(ti.i32, N)
+        self.own_off = ti.field(ti.i32, N + 1)
+        self.pair_j = ti.field(ti.i32, P)
+        self.hist = ti.Vector.field(3, float, P)
+        self.pair_f = ti.Vector.field(3, float, P)     # force on the owner
+        self.pair_ti = ti.Vector.field(3, float, P)    # torque on the owner
+        self.pair_tj = ti.Vector.field(3, float, P)    # torque on the partner
+        self.old_cnt = ti.field(ti.i32, N)
+        self.old_off = ti.field(ti.i32, N + 1)
+        self.old_j = ti.field(ti.i32, P)
+        self.old_hist = ti.Vector.field(3, float, P)
+        # reverse table: pairs a particle belongs to without owning them
+        self.dn_cnt = ti.field(ti.i32, N)
+        self.dn_off = ti.field(ti.i32, N + 1)
+        self.dn_fill = ti.field(ti.i32, N)
+        self.dn_pair = ti.field(ti.i32, P)
+
+        # bonds
+        self.n_bonds = ti.field(ti.i32, ())
+        self.b_i = ti.field(ti.i32, B)
+        self.b_j = ti.field(ti.i32, B)
+        self.b_rb = ti.field(float, B)
+        self.b_kn = ti.field(float, B)
+        self.b_kt = ti.field(float, B)
+        self.b_sigc = ti.field(float, B)
+        self.b_tauc = ti.field(float, B)
+        self.b_sep = ti.field(float, B)                # separation distance that ends the bond
+        self.b_damp = ti.field(float, B)               # viscous damping ratio of the bond springs
+        self.b_fn = ti.field(float, B)
+        self.b_ft = ti.Vector.field(3, float, B)
+        self.b_mn = ti.field(float, B)
+        self.b_mt = ti.Vector.field(3, float, B)
+        self.b_n = ti.Vector.field(3, float, B)
+        self.b_state = ti.field(ti.i32, B)
+        self.b_time = ti.field(float, B)
+        self.b_sig_ratio = ti.field(float, B)
+        self.b_tau_ratio = ti.field(float, B)
+        self.b_f = ti.Vector.field(3, float, B)        # force on i
+        self.b_ti = ti.Vector.field(3, float, B)
+        self.b_tj = ti.Vector.field(3, float, B)
+        self.bond_off = ti.field(ti.i32, N + 1)
+        self.bond_ref = ti.field(ti.i32, 2 * B)        # 2 * bond + side (0: particle is i)
+
+        # scalars
+        self.flag_rebuild = ti.field(ti.i32, ())
+        self.overflow = ti.field(ti.i32, ())
+        self.n_pairs = ti.field(ti.i32, ())
+        self.gravity = ti.Vector.field(3, float, ())
+        self.cell_size = ti.field(float, ())
+        self.origin = ti.Vector.field(3, float, ())
+        self.skin = ti.field(float, ())
+        self.local_damping = ti.field(float, ())
+        self.break_on_separation = ti.field(ti.i32, ())
+        self.time = ti.field(float, ())

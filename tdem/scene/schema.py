@@ -1,0 +1,183 @@
+"""Typed scene description.
+
+Every run is described by a :class:`Scene`. The loader (``tdem.scene.load``)
+turns a TOML document into these dataclasses, converting units to SI and
+validating every value once; everything downstream (builders, engine, outputs)
+trusts them and never re-validates.
+
+All quantities are SI. Field names carry their unit where it is not obvious.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Optional, Tuple, Union
+
+Vec3 = Tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class SimulationConfig:
+    backend: str = "cpu"                 # "cpu" | "cuda" | "auto"
+    precision: str = "f64"               # "f64" | "f32"
+    dt_s: Optional[float] = None         # None: dt_fraction x critical step
+    dt_fraction: float = 0.2             # of min(Rayleigh step, bond spring step)
+    duration_s: Optional[float] = None   # None: the loading wall's stop ends the run
+    gravity_m_per_s2: Vec3 = (0.0, 0.0, 0.0)
+    seed: int = 1
+    output_interval_s: Optional[float] = None  # None: 200 rows over the run
+    # Verlet skin of the neighbour lists, as a fraction of the smallest radius.
+    neighbour_skin_fraction: float = 0.3
+    # Width of the fixed per-particle neighbour tables (contacts j > i).
+    max_neighbours: int = 24
+    # Mass scaling for quasi-static runs: density x this factor (1 = off).
+    density_scale: float = 1.0
+    # Steps fused into one kernel launch sequence between host checks.
+    steps_per_batch: int = 50
+    threads: Optional[int] = None        # CPU threads (None: all cores)
+    # PFC-style local damping coefficient (0 = off); for quasi-static loading only
+    local_damping: float = 0.0
+
+
+@dataclass(frozen=True)
+class Material:
+    name: str
+    density_kg_m3: float
+    poisson: float
+    shear_modulus_Pa: float
+
+    @property
+    def youngs_modulus_Pa(self) -> float:
+        return 2.0 * self.shear_modulus_Pa * (1.0 + self.poisson)
+
+
+@dataclass(frozen=True)
+class Interaction:
+    materials: Tuple[str, str]
+    restitution: float
+    static_friction: float
+    rolling_friction: float = 0.0
+
+
+@dataclass(frozen=True)
+class ParticleBody:
+    """Explicit spheres, inline or from a CSV file (already read by the loader)."""
+    kind: str                            # "particles"
+    material: str
+    positions_m: Tuple[Vec3, ...]
+    radii_m: Tuple[float, ...]
+    velocities_m_per_s: Optional[Tuple[Vec3, ...]] = None
+    angular_velocities_rad_per_s: Optional[Tuple[Vec3, ...]] = None
+    # per-particle material names when the file carries a material column
+    materials: Optional[Tuple[str, ...]] = None
+    # explicit bond list (zero-based row numbers); None: bonds found by search
+    bonds: Optional[Tuple[Tuple[int, int], ...]] = None
+    source_file: Optional[str] = None
+
+
+@dataclass(frozen=True)
+class PithMode:
+    """One normal distribution of pith sphere radii."""
+    mean_radius_m: float
+    sd_radius_m: float
+    # share of this mode among pith spheres, by number or by solid volume
+    fraction: float
+
+
+@dataclass(frozen=True)
+class StalkBody:
+    """The paper's stalk: ordered cortex rings plus a bimodal random pith."""
+    kind: str                            # "stalk"
+    material: str                        # cortex and pith share it unless overridden
+    diameter_m: float
+    length_m: float
+    cortex_thickness_m: float
+    cortex_spheres_per_ring: int = 24
+    ring_spacing_m: float = 1.8e-3
+    # cortex sphere radius; None: half the cortex thickness
+    cortex_radius_m: Optional[float] = None
+    small: PithMode = PithMode(0.2e-3, 0.025e-3, 0.9)
+    large: PithMode = PithMode(0.3e-3, 0.025e-3, 0.1)
+    fraction_by: str = "number"          # "number" | "volume"
+    target_solid_fraction: float = 0.58  # of the pith region
+    axes_m: Optional[Tuple[float, float]] = None   # elliptical section (2a, 2b)
+    center_m: Vec3 = (0.0, 0.0, 0.0)
+    axis: str = "x"                      # stalk axis direction: "x" | "y" | "z"
+    cortex_material: Optional[str] = None
+    pith_material: Optional[str] = None
+    # largest overlap allowed between built spheres, fraction of the smaller radius
+    overlap_tolerance: float = 0.01
+    cache: bool = True
+
+
+Body = Union[ParticleBody, StalkBody]
+
+
+@dataclass(frozen=True)
+class BondConfig:
+    normal_stiffness_per_area_N_per_m3: float
+    shear_stiffness_per_area_N_per_m3: float
+    critical_normal_stress_Pa: float
+    critical_shear_stress_Pa: float
+    disk_radius_m: Optional[float] = None        # EDEM Bonding: fixed R_B
+    disk_radius_scale: Optional[float] = None    # EDEM Bonding V2: scale x min radius
+    contact_radius_factor: float = 1.1
+    formation_time_s: float = 0.0
+    break_on_separation: bool = False
+    # viscous damping of the bond springs, as a ratio of critical damping (0 = off)
+    damping_ratio: float = 0.0
+
+
+@dataclass(frozen=True)
+class Wall:
+    name: str
+    kind: str                            # "plane"
+    point_m: Vec3
+    normal: Vec3                         # unit, points into the domain
+    material: str
+    velocity_m_per_s: Vec3 = (0.0, 0.0, 0.0)
+    size_m: Tuple[float, float] = (0.05, 0.05)
+    role: Optional[str] = None           # "loading" marks the platen that ends the run
+    stop_displacement_m: Optional[float] = None
+
+
+@dataclass(frozen=True)
+class OutputConfig:
+    # a drop of at least this fraction of the peak force after a peak marks rupture
+    rupture_drop_fraction: float = 0.15
+    # warn when peak kinetic energy / platen work exceeds this
+    quasi_static_warning_ratio: float = 0.05
+    snapshots: int = 0
+    vtk: int = 0
+
+
+@dataclass(frozen=True)
+class Scene:
+    simulation: SimulationConfig
+    materials: Tuple[Material, ...]
+    interactions: Tuple[Interaction, ...]
+    bodies: Tuple[Body, ...]
+    walls: Tuple[Wall, ...] = ()
+    bond: Optional[BondConfig] = None
+    output: OutputConfig = field(default_factory=OutputConfig)
+    source_path: Optional[str] = None    # the TOML file, for messages and relative paths
+    # the resolved document after overrides, kept for hashing and provenance
+    document: Optional[dict] = None
+
+    def material_index(self, name: str) -> int:
+        for k, m in enumerate(self.materials):
+            if m.name == name:
+                return k
+        raise KeyError(name)
+
+    def interaction_for(self, a: str, b: str) -> Optional[Interaction]:
+        for it in self.interactions:
+            if set(it.materials) == {a, b} and (a == b or it.materials[0] != it.materials[1]):
+                return it
+        return None
+
+    @property
+    def loading_wall(self) -> Optional[Wall]:
+        for w in self.walls:
+            if w.role == "loading":
+                return w
+        return None
