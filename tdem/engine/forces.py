@@ -1,6 +1,6 @@
 """Force kernels: pair contacts, bonds, walls, and the per-particle gather.
 
-One launch of :func:`compute_forces` runs, as separate parallel phases,
+One call of :func:`compute_forces` runs, as separate parallel phases,
 (1) every owned contact pair, (2) every intact bond, and (3) per particle the
 gather of its pair and bond contributions, its wall contacts, gravity,
 external load and local damping, followed by the second half-kick of
@@ -13,11 +13,11 @@ from tdem.engine.bond import (MODE_INTACT, MODE_SEPARATION, MODE_SHEAR, MODE_TEN
 from tdem.engine.contact import damping_beta, hertz_mindlin, rolling_torque
 
 
-@ti.kernel
+@ti.func
 def compute_forces(s: ti.template(), dt_hist: float, dt_kick: float):
     # (1) contact pairs, once per pair at its owner i
     for i in range(s.N):
-        for k in range(s.own_off[i], s.own_off[i] + s.own_cnt[i]):
+        for k in range(s.own_off[i], ti.min(s.own_off[i] + s.own_cnt[i], s.P)):
             j = s.pair_j[k]
             d = s.x[j] - s.x[i]
             dist = d.norm()
@@ -97,10 +97,10 @@ def compute_forces(s: ti.template(), dt_hist: float, dt_kick: float):
     for i in range(s.N):
         f = s.m[i] * s.gravity[None] + s.f_ext[i]
         t = ti.Vector([0.0, 0.0, 0.0])
-        for k in range(s.own_off[i], s.own_off[i] + s.own_cnt[i]):
+        for k in range(s.own_off[i], ti.min(s.own_off[i] + s.own_cnt[i], s.P)):
             f += s.pair_f[k]
             t += s.pair_ti[k]
-        for q in range(s.dn_off[i], s.dn_off[i + 1]):
+        for q in range(s.dn_off[i], ti.min(s.dn_off[i + 1], s.P)):
             k = s.dn_pair[q]
             f -= s.pair_f[k]
             t += s.pair_tj[k]

@@ -7,7 +7,7 @@ velocity, as in LIGGGHTS.
 import taichi as ti
 
 
-@ti.kernel
+@ti.func
 def kick_drift(s: ti.template(), dt: float):
     half_skin_sq = 0.25 * s.skin[None] * s.skin[None]
     for i in range(s.N):

@@ -9,6 +9,10 @@ covers every smaller partner.
 
 All orders are fixed (buckets and reverse tables are sorted), so a rebuild
 gives the same tables whatever the thread count.
+
+The phases are ``ti.func``s whose loops run ``N * flag_rebuild`` times: the
+step kernel calls them every step and they do nothing unless a particle has
+moved more than half the skin, so no host round trip decides a rebuild.
 """
 import taichi as ti
 
@@ -25,27 +29,38 @@ def owns(s: ti.template(), i: ti.i32, j: ti.i32) -> ti.i32:
     return (s.r[i] > s.r[j]) or (s.r[i] == s.r[j] and i < j)
 
 
-@ti.kernel
+@ti.func
+def rebuild_neighbours(s: ti.template()):
+    save_old_pairs(s)
+    bin_particles(s)
+    count_pairs(s)
+    fill_pairs(s)
+    if s.flag_rebuild[None] == 1:
+        s.n_rebuilds[None] += 1
+    s.flag_rebuild[None] = 0
+
+
+@ti.func
 def bin_particles(s: ti.template()):
-    for h in range(s.H):
+    for h in range(s.H * s.flag_rebuild[None]):
         s.cell_count[h] = 0
         s.cell_fill[h] = 0
-    for i in range(s.N):
+    for i in range(s.N * s.flag_rebuild[None]):
         c = ti.floor((s.x[i] - s.origin[None]) / s.cell_size[None]).cast(ti.i32)
         s.cell_of[i] = c
         ti.atomic_add(s.cell_count[cell_hash(c, s.H - 1)], 1)
         s.x_ref[i] = s.x[i]
     ti.loop_config(serialize=True)
-    for h in range(s.H):
+    for h in range(s.H * s.flag_rebuild[None]):
         if h == 0:
             s.cell_start[0] = 0
         s.cell_start[h + 1] = s.cell_start[h] + s.cell_count[h]
-    for i in range(s.N):
+    for i in range(s.N * s.flag_rebuild[None]):
         h = cell_hash(s.cell_of[i], s.H - 1)
         slot = ti.atomic_add(s.cell_fill[h], 1)
         s.cell_items[s.cell_start[h] + slot] = i
     # fixed order inside each bucket (insertion sort; buckets are short)
-    for h in range(s.H):
+    for h in range(s.H * s.flag_rebuild[None]):
         a = s.cell_start[h]
         b = s.cell_start[h + 1]
         for k in range(a + 1, b):
@@ -57,22 +72,22 @@ def bin_particles(s: ti.template()):
             s.cell_items[m + 1] = key
 
 
-@ti.kernel
+@ti.func
 def save_old_pairs(s: ti.template()):
-    for i in range(s.N):
+    for i in range(s.N * s.flag_rebuild[None]):
         s.old_cnt[i] = s.own_cnt[i]
         s.old_off[i] = s.own_off[i]
-    for k in range(s.n_pairs[None]):
+    for k in range(s.n_pairs[None] * s.flag_rebuild[None]):
         s.old_j[k] = s.pair_j[k]
         s.old_hist[k] = s.hist[k]
 
 
-@ti.kernel
+@ti.func
 def count_pairs(s: ti.template()):
-    for i in range(s.N):
+    for i in range(s.N * s.flag_rebuild[None]):
         s.dn_cnt[i] = 0
         s.dn_fill[i] = 0
-    for i in range(s.N):
+    for i in range(s.N * s.flag_rebuild[None]):
         ci = s.cell_of[i]
         nc = s.reach[i]
         cnt = 0
@@ -90,21 +105,23 @@ def count_pairs(s: ti.template()):
                                 ti.atomic_add(s.dn_cnt[j], 1)
         s.own_cnt[i] = cnt
     ti.loop_config(serialize=True)
-    for i in range(s.N):
+    for i in range(s.N * s.flag_rebuild[None]):
         if i == 0:
             s.own_off[0] = 0
             s.dn_off[0] = 0
         s.own_off[i + 1] = s.own_off[i] + s.own_cnt[i]
         s.dn_off[i + 1] = s.dn_off[i] + s.dn_cnt[i]
-    s.n_pairs[None] = s.own_off[s.N]
-    s.overflow[None] = 0
-    if s.own_off[s.N] > s.P:
-        s.overflow[None] = 1
+    if s.flag_rebuild[None] == 1:
+        s.n_pairs[None] = ti.min(s.own_off[s.N], s.P)
+        if s.own_off[s.N] > s.P:
+            # the host raises after the step; until then keep the old tables
+            s.overflow[None] = s.own_off[s.N]
+            s.flag_rebuild[None] = 0
 
 
-@ti.kernel
+@ti.func
 def fill_pairs(s: ti.template()):
-    for i in range(s.N):
+    for i in range(s.N * s.flag_rebuild[None]):
         ci = s.cell_of[i]
         nc = s.reach[i]
         k = s.own_off[i]
@@ -128,7 +145,7 @@ def fill_pairs(s: ti.template()):
                                 slot = ti.atomic_add(s.dn_fill[j], 1)
                                 s.dn_pair[s.dn_off[j] + slot] = k
                                 k += 1
-    for j in range(s.N):
+    for j in range(s.N * s.flag_rebuild[None]):
         a = s.dn_off[j]
         b = s.dn_off[j + 1]
         for k in range(a + 1, b):

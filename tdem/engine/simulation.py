@@ -84,12 +84,14 @@ class Simulation:
             self._upload_bonds(self._bond_pairs)
         self.steps = 0
         self.time_s = 0.0
-        self.n_rebuilds = 0
+        # tiny systems on the CPU run many steps per launch, serially
+        self.serial = self.arch in ("x64", "arm64") and n < cfg.serial_below_particles
         self._loading = next((k for k, w in enumerate(walls) if w.role == "loading"), None)
-        self._rebuild()
-        from tdem.engine.forces import compute_forces
+        self._end_step = self._last_step()
+        from tdem.engine.stepper import initialise
 
-        compute_forces(self.s, 0.0, 0.0)
+        initialise(self.s)
+        self._check_overflow()
 
     @classmethod
     def from_scene(cls, scene: Scene) -> "Simulation":
@@ -259,35 +261,36 @@ class Simulation:
             "damping_ratio": np.full(m, b.damping_ratio),
         }
 
-    def _rebuild(self):
-        from tdem.engine import neighbours as nb
-
-        s = self.s
-        nb.save_old_pairs(s)
-        nb.bin_particles(s)
-        nb.count_pairs(s)
-        if s.overflow[None]:
-            need = int(s.n_pairs[None])
+    def _check_overflow(self):
+        need = int(self.s.overflow[None])
+        if need:
             raise SimulationAborted(
                 f"{self.scene.source_path or 'scene'}: {need} contact candidates exceed the table of "
-                f"{s.P} ({self.scene.simulation.max_neighbours} per particle) at step {self.steps}; raise "
-                "simulation.max_neighbours, or check for particles collapsing into each other (time step)"
+                f"{self.s.P} ({self.scene.simulation.max_neighbours} per particle) near step {self.steps}; "
+                "raise simulation.max_neighbours, or check for particles collapsing into each other (time step)"
             )
-        nb.fill_pairs(s)
-        s.flag_rebuild[None] = 0
-        self.n_rebuilds += 1
+
+    @property
+    def n_rebuilds(self) -> int:
+        return int(self.s.n_rebuilds[None])
 
     # ------------------------------------------------------------- stepping
-    @property
-    def finished(self) -> bool:
+    def _last_step(self) -> float:
+        """Step count at which the run is over (duration or the loading wall's stop)."""
         cfg = self.scene.simulation
-        if cfg.duration_s is not None and self.time_s >= cfg.duration_s - 0.5 * self.dt_s:
-            return True
+        last = float("inf")
+        if cfg.duration_s is not None:
+            last = math.ceil(cfg.duration_s / self.dt_s - 0.5)
         if self._loading is not None:
             w = self.scene.walls[self._loading]
-            if w.stop_displacement_m is not None and self.loading_travel_m() >= w.stop_displacement_m:
-                return True
-        return False
+            speed = float(np.linalg.norm(w.velocity_m_per_s))
+            if w.stop_displacement_m is not None and speed > 0.0:
+                last = min(last, math.ceil(w.stop_displacement_m / (speed * self.dt_s) - 1e-9))
+        return last
+
+    @property
+    def finished(self) -> bool:
+        return self.steps >= self._end_step
 
     def loading_travel_m(self) -> float:
         """Total travel of the loading wall since the start (prescribed motion)."""
@@ -298,24 +301,31 @@ class Simulation:
 
     def step(self, n: int = 1) -> int:
         """Advance up to n steps; stop early when the run is finished. Returns steps done."""
-        from tdem.engine.forces import compute_forces
-        from tdem.engine.integrator import kick_drift
+        from tdem.engine.stepper import step_parallel, steps_serial
 
         s = self.s
         dt = self.dt_s
         bond = self.scene.bond
+        n = int(min(n, self._end_step - self.steps))
+        if n <= 0:
+            return 0
         done = 0
-        for _ in range(int(n)):
-            if self.finished:
-                break
-            kick_drift(s, dt)
-            if s.flag_rebuild[None]:
-                self._rebuild()
-            compute_forces(s, dt, 0.5 * dt)
-            self.steps += 1
+        while done < n:
+            chunk = n - done
+            pending_bonds = bond is not None and not self._bonds_formed
+            if pending_bonds:
+                # stop exactly at the formation step
+                chunk = max(1, min(chunk, math.ceil(bond.formation_time_s / dt - 1e-9) - self.steps))
+            if self.serial:
+                steps_serial(s, dt, chunk)
+            else:
+                for _ in range(chunk):
+                    step_parallel(s, dt)
+            done += chunk
+            self.steps += chunk
             self.time_s = self.steps * dt
-            done += 1
-            if bond is not None and not self._bonds_formed and self.time_s >= bond.formation_time_s:
+            self._check_overflow()
+            if pending_bonds and self.time_s >= bond.formation_time_s - 1e-12:
                 self._upload_bonds(self._find_bond_pairs(s.x.to_numpy().astype(float)))
         return done
 
@@ -392,6 +402,8 @@ class Simulation:
         m = self.n_bonds
         if m == 0:
             return 0
+        if m == 1:
+            return int(self.s.b_state[0] == 0)
         return int(np.count_nonzero(self.s.b_state.to_numpy()[:m] == 0))
 
     def bond_forces(self) -> dict:

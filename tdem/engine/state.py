@@ -104,7 +104,8 @@ class State:
 
         # scalars
         self.flag_rebuild = ti.field(ti.i32, ())
-        self.overflow = ti.field(ti.i32, ())
+        self.overflow = ti.field(ti.i32, ())          # pairs needed when the table overflowed
+        self.n_rebuilds = ti.field(ti.i32, ())
         self.n_pairs = ti.field(ti.i32, ())
         self.gravity = ti.Vector.field(3, float, ())
         self.cell_size = ti.field(float, ())

@@ -34,6 +34,8 @@ class SimulationConfig:
     # Steps fused into one kernel launch sequence between host checks.
     steps_per_batch: int = 50
     threads: Optional[int] = None        # CPU threads (None: all cores)
+    # below this many particles (CPU only) steps run serially, many per kernel launch
+    serial_below_particles: int = 1024
     # PFC-style local damping coefficient (0 = off); for quasi-static loading only
     local_damping: float = 0.0
 

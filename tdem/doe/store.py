@@ -1,0 +1,108 @@
+"""SQLite store of a sweep: one row per run, committed only when the run has ended.
+
+The run id is the primary key, so a rerun can never duplicate a row. A row
+is written in one transaction after its run returned (finished or failed); a
+run killed mid-way leaves no row and is simply run again next time. SQLite's
+journal makes a SIGKILL during a commit safe: the row is there or not.
+"""
+from __future__ import annotations
+
+import json
+import sqlite3
+import time
+from pathlib import Path
+from typing import Dict, List, Optional, Sequence
+
+from tdem import io as tio
+from tdem.errors import DataError
+
+DB_NAME = "runs.sqlite"
+CSV_NAME = "runs.csv"
+STATUS_OK = "ok"
+STATUS_FAILED = "failed"
+STATUS_INCOMPLETE = "incomplete"
+
+
+def _q(name: str) -> str:
+    return '"' + name.replace('"', '""') + '"'
+
+
+class RunStore:
+    def __init__(self, directory, factor_codes: Sequence[str], responses: Sequence[str]):
+        self.dir = Path(directory)
+        self.dir.mkdir(parents=True, exist_ok=True)
+        self.path = self.dir / DB_NAME
+        self.factor_codes = list(factor_codes)
+        self.responses = list(responses)
+        self.con = sqlite3.connect(str(self.path), timeout=30.0, isolation_level=None)
+        # rollback journal, not WAL: WAL needs shared memory and breaks on network file systems,
+        # where a cluster sweep's folder is likely to live
+        self.con.execute("PRAGMA journal_mode=DELETE")
+        self.con.execute("PRAGMA synchronous=FULL")
+        self._create()
+
+    def columns(self) -> List[str]:
+        cols = ["run_id", "std_order", "point_type", "seed"]
+        cols += [f"{c}_coded" for c in self.factor_codes] + list(self.factor_codes)
+        cols += list(self.responses)
+        cols += ["status", "error", "wall_time_s", "scene_hash", "spec_hash", "finished_at"]
+        return cols
+
+    def _create(self):
+        cols = self.columns()
+        types = {"run_id": "TEXT PRIMARY KEY", "std_order": "INTEGER", "point_type": "TEXT", "seed": "INTEGER",
+                 "status": "TEXT NOT NULL", "error": "TEXT", "wall_time_s": "REAL", "scene_hash": "TEXT",
+                 "spec_hash": "TEXT NOT NULL", "finished_at": "TEXT"}
+        ddl = ", ".join(f"{_q(c)} {types.get(c, 'REAL')}" for c in cols)
+        self.con.execute(f"CREATE TABLE IF NOT EXISTS runs ({ddl})")
+        self.con.execute("CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT)")
+        have = [r[1] for r in self.con.execute("PRAGMA table_info(runs)")]
+        missing = [c for c in cols if c not in have]
+        if missing:
+            # a different study was swept into this folder before
+            raise DataError(f"{self.path}: the store was made for other factors/responses (missing columns "
+                            f"{', '.join(missing)}); use a new --out folder for this study")
+
+    def set_meta(self, key: str, value) -> None:
+        with self.con:
+            self.con.execute("INSERT OR REPLACE INTO meta(key, value) VALUES (?, ?)", (key, json.dumps(value)))
+
+    def get_meta(self, key: str, default=None):
+        r = self.con.execute("SELECT value FROM meta WHERE key = ?", (key,)).fetchone()
+        return default if r is None else json.loads(r[0])
+
+    def finished(self) -> Dict[str, dict]:
+        """run_id -> row for runs that ended with status ok."""
+        return {r["run_id"]: r for r in self.rows() if r["status"] == STATUS_OK}
+
+    def rows(self) -> List[dict]:
+        cur = self.con.execute("SELECT * FROM runs ORDER BY std_order, run_id")
+        names = [d[0] for d in cur.description]
+        return [dict(zip(names, r)) for r in cur.fetchall()]
+
+    def record(self, row: dict) -> None:
+        cols = self.columns()
+        vals = [row.get(c) for c in cols]
+        if "finished_at" in cols and row.get("finished_at") is None:
+            vals[cols.index("finished_at")] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+        sql = (f"INSERT INTO runs ({', '.join(_q(c) for c in cols)}) VALUES ({', '.join('?' for _ in cols)}) "
+               f"ON CONFLICT(run_id) DO UPDATE SET "
+               + ", ".join(f"{_q(c)} = excluded.{_q(c)}" for c in cols if c != "run_id"))
+        # "BEGIN IMMEDIATE ... COMMIT": the row is durable before we report it done
+        self.con.execute("BEGIN IMMEDIATE")
+        try:
+            self.con.execute(sql, vals)
+            self.con.execute("COMMIT")
+        except BaseException:
+            self.con.execute("ROLLBACK")
+            raise
+
+    def export_csv(self, path: Optional[Path] = None) -> Path:
+        path = Path(path) if path else self.dir / CSV_NAME
+        cols = self.columns()
+        rows = self.rows()
+        tio.write_csv(path, cols, ([r.get(c) if r.get(c) is not None else "" for c in cols] for r in rows))
+        return path
+
+    def close(self):
+        self.con.close()

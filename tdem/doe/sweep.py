@@ -1,0 +1,285 @@
+"""Run every design point of a study, locally or on a Dask cluster, resumably.
+
+Each run calls ``runner(scene_path, out_dir, overrides) -> summary dict``
+(default :func:`tdem.run.run_scene_file`, imported lazily inside the worker,
+so Taichi is initialised in the worker process and never in a parent that
+forks). Local workers are a ``ProcessPoolExecutor`` with the *spawn* start
+method; with a scheduler address runs are submitted to Dask distributed.
+
+Only the parent process writes the SQLite store; a row is committed when its
+run has ended, so stopping the sweep (Ctrl-C, SIGKILL) loses only runs that
+were still going, and a rerun with the same --out does exactly those.
+A run that raises is recorded with status "failed" and its error; the sweep
+goes on. Failed and incomplete runs are tried again by a rerun.
+"""
+from __future__ import annotations
+
+import concurrent.futures as cf
+import json
+import math
+import multiprocessing
+import time
+import traceback
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable, Dict, List, Optional, Sequence
+
+from tdem import io as tio
+from tdem.doe.store import STATUS_FAILED, STATUS_INCOMPLETE, STATUS_OK, RunStore
+from tdem.doe.study import RunSpec, Study, load_study
+from tdem.errors import DataError
+
+Runner = Callable[[str, str, List[str]], dict]
+
+
+def _default_runner():
+    from tdem.run import run_scene_file  # lazy: importing tdem.run must not happen in the parent unasked
+    return run_scene_file
+
+
+def _one_line(err: BaseException) -> str:
+    msg = str(err).strip().splitlines()
+    return f"{type(err).__name__}: {msg[0] if msg else ''}"[:2000]
+
+
+def _scene_hash(spec: dict) -> str:
+    try:
+        from tdem.scene import load_scene, scene_hash  # optional until the scene package provides it
+        return str(scene_hash(load_scene(spec["scene_path"], list(spec["overrides"]))))
+    except Exception:
+        return spec["spec_hash"]
+
+
+def execute_run(spec: dict, out_dir: str, runner: Optional[Runner] = None) -> dict:
+    """Run one design point; never raises (the error goes into the returned dict). Runs in the worker."""
+    t0 = time.perf_counter()
+    result = {"run_id": spec["run_id"], "summary": None, "error": None}
+    try:
+        fn = runner if runner is not None else _default_runner()
+        Path(out_dir).mkdir(parents=True, exist_ok=True)
+        summary = fn(spec["scene_path"], out_dir, list(spec["overrides"]))
+        if not isinstance(summary, dict):
+            raise TypeError(f"the runner returned {type(summary).__name__}, not a summary dict")
+        result["summary"] = summary
+        result["scene_hash"] = str(summary.get("scene_hash") or _scene_hash(spec))
+    except BaseException as err:  # a failed run is data, not a reason to stop the sweep
+        if isinstance(err, KeyboardInterrupt):
+            raise
+        result["error"] = _one_line(err)
+        result["traceback"] = traceback.format_exc()
+    result["elapsed_s"] = time.perf_counter() - t0
+    return result
+
+
+def _number(v):
+    if v is None:
+        return None
+    if isinstance(v, bool):
+        return float(v)
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        return None
+    return f if math.isfinite(f) else None
+
+
+@dataclass
+class SweepResult:
+    out_dir: str
+    store_path: str
+    csv_path: str
+    n_runs: int
+    n_skipped: int              # already finished before this call
+    n_ok: int                   # finished by this call
+    n_failed: int               # failed or incomplete in this call
+    failed: Dict[str, str] = field(default_factory=dict)
+
+
+def _row_for(spec: RunSpec, spec_hash: str, result: dict, responses: Sequence[str]) -> dict:
+    row = {"run_id": spec.run_id, "std_order": spec.std_order, "point_type": spec.point_type, "seed": spec.seed,
+           "spec_hash": spec_hash}
+    for c, v in spec.coded.items():
+        row[f"{c}_coded"] = v
+    row.update(spec.actual)
+    summ = result.get("summary")
+    if summ is None:
+        row["status"] = STATUS_FAILED
+        row["error"] = result.get("error") or "unknown error"
+        row["wall_time_s"] = result.get("elapsed_s")
+        row["scene_hash"] = spec_hash
+        return row
+    for r in responses:
+        row[r] = _number(summ.get(r))
+    row["wall_time_s"] = _number(summ.get("wall_time_s")) or result.get("elapsed_s")
+    row["scene_hash"] = result.get("scene_hash") or spec_hash
+    if summ.get("complete", True) is False:
+        row["status"] = STATUS_INCOMPLETE
+        row["error"] = str(summ.get("error") or summ.get("message") or "run ended before it was complete")
+    else:
+        row["status"] = STATUS_OK
+        row["error"] = None
+    return row
+
+
+def _check_columns(study: Study):
+    reserved = {"run_id", "std_order", "point_type", "seed", "status", "error", "wall_time_s", "scene_hash",
+                "spec_hash", "finished_at"}
+    names = [f.code for f in study.varied] + [f"{f.code}_coded" for f in study.varied] + list(study.responses)
+    for n in names:
+        if n in reserved or names.count(n) > 1:
+            raise DataError(f"{study.source or study.name}: name {n!r} clashes with another column of the run "
+                            f"table; rename the factor code or response")
+
+
+def run_specs(study: Study, out_dir, workers: int = 1, scheduler=None, runner: Optional[Runner] = None,
+              progress: bool = True, batch: Optional[int] = None, specs: Optional[List[RunSpec]] = None) -> SweepResult:
+    """Run the study's design points (or ``specs``) into ``out_dir``; resumable."""
+    _check_columns(study)
+    if not Path(study.scene_path).is_file():
+        raise DataError(f"{study.source or study.name}: [study] scene {study.scene_path} does not exist; "
+                        f"give the scene file's path relative to the study file")
+    out = Path(out_dir).resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    specs = study.runs() if specs is None else specs
+    store = RunStore(out, [f.code for f in study.varied], study.responses)
+    try:
+        store.set_meta("study", study.to_dict())
+        tio.write_json(out / "study.json", study.to_dict())
+        hashes = {s.run_id: s.spec_hash() for s in specs}
+        done = store.finished()
+        for rid, row in done.items():
+            if rid in hashes and row["spec_hash"] != hashes[rid]:
+                raise DataError(f"{out}: run {rid} was finished with a different scene or overrides than this "
+                                f"study asks for (scene file or factor levels changed); use a new --out folder")
+        pending = [s for s in specs if s.run_id not in done]
+        res = SweepResult(str(out), str(store.path), str(out / "runs.csv"), len(specs), len(specs) - len(pending), 0, 0)
+        store.export_csv()
+        if not pending:
+            return res
+        from tqdm import tqdm
+        bar = tqdm(total=len(pending), desc=study.name, unit="run", disable=not progress, dynamic_ncols=True)
+        by_id = {s.run_id: s for s in pending}
+
+        def commit(result: dict):
+            spec = by_id[result["run_id"]]
+            row = _row_for(spec, hashes[spec.run_id], result, study.responses)
+            store.record(row)
+            store.export_csv()
+            if row["status"] == STATUS_OK:
+                res.n_ok += 1
+            else:
+                res.n_failed += 1
+                res.failed[spec.run_id] = row["error"]
+                if result.get("traceback"):
+                    tio.write_text(out / "runs" / spec.run_id / "error.txt", result["traceback"])
+            bar.update(1)
+            bar.set_postfix(ok=res.n_ok + res.n_skipped, failed=res.n_failed)
+
+        jobs = [(asdict_spec(s), str(out / "runs" / s.run_id)) for s in pending]
+        try:
+            if scheduler is not None:
+                _run_dask(scheduler, jobs, runner, commit, batch)
+            elif workers <= 1:
+                for spec, d in jobs:
+                    commit(execute_run(spec, d, runner))
+            else:
+                _run_pool(workers, jobs, runner, commit, batch)
+        finally:
+            bar.close()
+        return res
+    finally:
+        store.close()
+
+
+def asdict_spec(s: RunSpec) -> dict:
+    d = asdict(s)
+    d["overrides"] = list(s.overrides)
+    d["spec_hash"] = s.spec_hash()
+    return d
+
+
+def _run_pool(workers: int, jobs, runner, commit, batch):
+    window = max(1, int(batch) if batch else 2 * workers)
+    ctx = multiprocessing.get_context("spawn")
+    ex = cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx)
+    it = iter(jobs)
+    live = {}
+    try:
+        def top_up():
+            while len(live) < window:
+                try:
+                    spec, d = next(it)
+                except StopIteration:
+                    return
+                live[ex.submit(execute_run, spec, d, runner)] = spec
+        top_up()
+        while live:
+            finished, _ = cf.wait(list(live), return_when=cf.FIRST_COMPLETED)
+            for fut in finished:
+                spec = live.pop(fut)
+                try:
+                    result = fut.result()
+                except Exception as err:  # the worker process died (e.g. out of memory)
+                    result = {"run_id": spec["run_id"], "summary": None, "error": _one_line(err)}
+                commit(result)
+            top_up()
+    except BaseException:
+        ex.shutdown(wait=False, cancel_futures=True)
+        raise
+    ex.shutdown(wait=True)
+
+
+def _run_dask(scheduler, jobs, runner, commit, batch):
+    try:
+        from distributed import Client, as_completed
+    except ImportError:
+        raise DataError("--scheduler needs dask distributed (pip install 'dask[distributed]')") from None
+    own = not hasattr(scheduler, "submit")
+    try:
+        client = Client(scheduler, timeout=30) if own else scheduler
+    except OSError as err:
+        raise DataError(f"cannot reach the Dask scheduler at {scheduler}: {err}; start it with "
+                        f"'dask scheduler' and give its tcp://HOST:PORT") from None
+    window = int(batch) if batch else len(jobs)
+    it = iter(jobs)
+    try:
+        futs = {}
+
+        def submit_next():
+            try:
+                spec, d = next(it)
+            except StopIteration:
+                return None
+            f = client.submit(execute_run, spec, d, runner, pure=False, key=f"tdem-run-{spec['run_id']}-{time.time_ns()}")
+            futs[f] = spec
+            return f
+
+        first = [f for f in (submit_next() for _ in range(max(1, window))) if f is not None]
+        ac = as_completed(first)
+        for fut in ac:
+            spec = futs.pop(fut)
+            try:
+                result = fut.result()
+            except Exception as err:
+                result = {"run_id": spec["run_id"], "summary": None, "error": _one_line(err)}
+            commit(result)
+            nf = submit_next()
+            if nf is not None:
+                ac.add(nf)
+    except BaseException:
+        for f in list(futs):
+            f.cancel()
+        raise
+    finally:
+        if own:
+            client.close()
+
+
+def run_study(study_path, out_dir, workers: int = 1, scheduler=None, runner: Optional[Runner] = None,
+              progress: bool = True, batch: Optional[int] = None) -> SweepResult:
+    """Load a study file and sweep it into ``out_dir`` (see :func:`run_specs`)."""
+    study = study_path if isinstance(study_path, Study) else load_study(study_path)
+    if workers < 1:
+        raise DataError(f"--workers must be >= 1, got {workers}")
+    return run_specs(study, out_dir, workers=workers, scheduler=scheduler, runner=runner, progress=progress,
+                     batch=batch)

@@ -1,0 +1,223 @@
+"""Parallel bonds against the analytic bond law and beam theory.
+
+Two bonded spheres are driven kinematically (their velocities are prescribed)
+so the bond's force and moment can be compared with S A delta, S J theta and
+S I theta; breakage is checked against the step where the analytic stress
+crosses its critical value; a cantilever of bonded spheres is compared with
+Euler-Bernoulli.
+"""
+import math
+
+import numpy as np
+import pytest
+
+from conftest import material, particle_scene
+from tdem.engine.simulation import Simulation
+from tdem.scene.schema import BondConfig
+
+R = 1.0e-3
+GAP = 1.0e-3 * R          # no Hertz contact between the pair
+SOFT = material("stalk", 1000.0, 0.3, 1.0e7)
+
+
+def bond(kn=1.0e9, kt=2.0e9, sigc=1e30, tauc=1e30, rb=0.8e-3, sep=False):
+    return BondConfig(kn, kt, sigc, tauc, disk_radius_m=rb, contact_radius_factor=1.1,
+                      break_on_separation=sep)
+
+
+def pair_sim(cfg, dt=1e-7):
+    scene = particle_scene([[0, 0, 0], [2 * R + GAP, 0, 0]], [R, R], mats=(SOFT,), bonds=[[0, 1]], bond=cfg,
+                           dt=dt)
+    sim = Simulation(scene)
+    sim.set_kinematic([True, True])
+    return sim
+
+
+def geometry(rb):
+    area = math.pi * rb**2
+    j = 0.5 * math.pi * rb**4
+    return area, j, 0.5 * j
+
+
+def test_stretch_gives_kn_area_delta():
+    cfg = bond()
+    sim = pair_sim(cfg)
+    u = 1e-3
+    sim.set_state(velocity=[[0, 0, 0], [u, 0, 0]])
+    sim.step(400)
+    area, _, _ = geometry(cfg.disk_radius_m)
+    delta = u * sim.time_s
+    bf = sim.bond_forces()
+    assert bf["f_n"][0] == pytest.approx(cfg.normal_stiffness_per_area_N_per_m3 * area * delta, rel=1e-9)
+    assert np.linalg.norm(bf["f_t"][0]) < 1e-12 * bf["f_n"][0]
+    # the gather puts the pull on both particles, opposite
+    f = sim.s.f.to_numpy()
+    np.testing.assert_allclose(f[1], [-bf["f_n"][0], 0, 0], rtol=1e-12)
+    np.testing.assert_allclose(f[0], [bf["f_n"][0], 0, 0], rtol=1e-12)
+
+
+def test_shear_gives_kt_area_delta():
+    cfg = bond()
+    sim = pair_sim(cfg)
+    u = 1e-4                                 # total shear 4e-9 m: the axis turns by 2e-6 rad
+    sim.set_state(velocity=[[0, 0, 0], [0, u, 0]])
+    sim.step(400)
+    area, _, _ = geometry(cfg.disk_radius_m)
+    delta = u * sim.time_s
+    bf = sim.bond_forces()
+    expected = cfg.shear_stiffness_per_area_N_per_m3 * area * delta
+    assert np.linalg.norm(bf["f_t"][0]) == pytest.approx(expected, rel=1e-9)
+    assert bf["f_t"][0][1] < 0                # resists the motion of j
+    assert abs(bf["f_n"][0]) < 1e-5 * expected
+
+
+def test_twist_gives_kt_polar_theta():
+    cfg = bond()
+    sim = pair_sim(cfg)
+    omega = 2.0
+    sim.set_state(angular_velocity=[[0, 0, 0], [omega, 0, 0]])
+    sim.step(400)
+    _, j, _ = geometry(cfg.disk_radius_m)
+    bf = sim.bond_forces()
+    assert bf["m_n"][0] == pytest.approx(-cfg.shear_stiffness_per_area_N_per_m3 * j * omega * sim.time_s, rel=1e-9)
+    assert np.linalg.norm(bf["f_t"][0]) < 1e-12 * abs(bf["m_n"][0]) / R
+
+
+def test_bend_gives_kn_inertia_theta():
+    cfg = bond()
+    sim = pair_sim(cfg)
+    omega = 2.0
+    # opposite spins of equal spheres: the contact point does not slide
+    sim.set_state(angular_velocity=[[0, 0, -omega / 2], [0, 0, omega / 2]])
+    sim.step(400)
+    _, _, i_bend = geometry(cfg.disk_radius_m)
+    bf = sim.bond_forces()
+    expected = -cfg.normal_stiffness_per_area_N_per_m3 * i_bend * omega * sim.time_s
+    np.testing.assert_allclose(bf["m_t"][0], [0, 0, expected], rtol=1e-9, atol=1e-9 * abs(expected))
+    assert np.linalg.norm(bf["f_t"][0]) < 1e-9 * abs(expected) / R
+
+
+def test_rigid_rotation_builds_no_bond_load():
+    cfg = bond()
+    dt = 1e-6
+    sim = pair_sim(cfg, dt=dt)
+    omega = np.array([0.3, -0.5, 2.0])
+    centre = np.array([R + GAP / 2, 0, 0])
+    x0 = sim.state()["position"] - centre
+    for k in range(1, 300):
+        theta = np.linalg.norm(omega) * k * dt
+        axis = omega / np.linalg.norm(omega)
+        # Rodrigues rotation of the initial configuration
+        xt = (x0 * math.cos(theta) + np.cross(axis, x0) * math.sin(theta)
+              + np.outer(x0 @ axis, axis) * (1 - math.cos(theta)))
+        v = np.cross(omega, xt)
+        # the drift inside the step lands the pair exactly on the rotated configuration
+        sim.set_state(position=xt + centre - v * dt, velocity=v, angular_velocity=[omega, omega])
+        sim.step(1)
+    area, j, i_bend = geometry(cfg.disk_radius_m)
+    bf = sim.bond_forces()
+    scale_f = cfg.normal_stiffness_per_area_N_per_m3 * area * 2 * R
+    scale_m = cfg.normal_stiffness_per_area_N_per_m3 * i_bend
+    assert abs(bf["f_n"][0]) < 1e-9 * scale_f
+    assert np.linalg.norm(bf["f_t"][0]) < 1e-9 * scale_f
+    assert abs(bf["m_n"][0]) < 1e-9 * scale_m
+    assert np.linalg.norm(bf["m_t"][0]) < 1e-9 * scale_m
+
+
+def break_step(sim, max_steps):
+    for _ in range(max_steps):
+        sim.step(1)
+        if sim.n_intact_bonds() == 0:
+            return sim.steps
+    return None
+
+
+def test_tensile_break_at_the_analytic_step():
+    cfg = bond(kn=1.0e12, sigc=7.3137e5)
+    dt, u = 1e-7, 1e-2
+    sim = pair_sim(cfg, dt=dt)
+    sim.set_state(velocity=[[0, 0, 0], [u, 0, 0]])
+    # sigma = kn delta crosses sigma_c after sigma_c / (kn u dt) steps
+    expected = math.floor(cfg.critical_normal_stress_Pa / (cfg.normal_stiffness_per_area_N_per_m3 * u * dt)) + 1
+    assert break_step(sim, 2 * expected) == expected
+    b = sim.bonds()
+    assert b.break_mode[0] == 1
+    assert b.break_time_s[0] == pytest.approx(expected * dt, rel=1e-12)
+    assert np.allclose(sim.s.f.to_numpy(), 0.0)   # a broken bond pulls no more
+
+
+def test_shear_break_at_the_analytic_step():
+    cfg = bond(kt=1.0e12, tauc=4.4321e5)
+    dt, u = 1e-7, 1e-3
+    sim = pair_sim(cfg, dt=dt)
+    sim.set_state(velocity=[[0, 0, 0], [0, 0, u]])
+    expected = math.floor(cfg.critical_shear_stress_Pa / (cfg.shear_stiffness_per_area_N_per_m3 * u * dt)) + 1
+    assert break_step(sim, 2 * expected) == expected
+    assert sim.bonds().break_mode[0] == 2
+
+
+def test_pure_bending_breaks_in_tension_at_the_analytic_step():
+    rb = 0.8e-3
+    cfg = bond(kn=1.0e12, sigc=6.1234e5, rb=rb)
+    dt, omega = 1e-7, 2.0
+    sim = pair_sim(cfg, dt=dt)
+    sim.set_state(angular_velocity=[[0, -omega / 2, 0], [0, omega / 2, 0]])
+    # sigma = |M_t| R_B / I = kn R_B theta
+    expected = math.floor(cfg.critical_normal_stress_Pa / (cfg.normal_stiffness_per_area_N_per_m3 * rb * omega * dt)) + 1
+    assert break_step(sim, 2 * expected) == expected
+    assert sim.bonds().break_mode[0] == 1
+
+
+def test_twist_breaks_in_shear_at_the_analytic_step():
+    rb = 0.8e-3
+    cfg = bond(kt=1.0e12, tauc=3.3333e5, rb=rb)
+    dt, omega = 1e-7, 2.0
+    sim = pair_sim(cfg, dt=dt)
+    sim.set_state(angular_velocity=[[0, 0, 0], [omega, 0, 0]])
+    # tau = |M_n| R_B / J = kt R_B theta
+    expected = math.floor(cfg.critical_shear_stress_Pa / (cfg.shear_stiffness_per_area_N_per_m3 * rb * omega * dt)) + 1
+    assert break_step(sim, 2 * expected) == expected
+    assert sim.bonds().break_mode[0] == 2
+
+
+def test_separation_failure_when_contact_spheres_part():
+    cfg = bond(kn=1.0, sep=True)
+    dt, u = 1e-7, 1.0
+    sim = pair_sim(cfg, dt=dt)
+    sim.set_state(velocity=[[0, 0, 0], [u, 0, 0]])
+    # the bond ends when the centre distance exceeds 1.1 (r_i + r_j)
+    limit = 1.1 * 2 * R
+    expected = math.floor((limit - (2 * R + GAP)) / (u * dt)) + 1
+    got = break_step(sim, 2 * expected)
+    assert abs(got - expected) <= 1            # the crossing may round either way
+    assert sim.bonds().break_mode[0] == 3
+
+
+def test_cantilever_tip_deflection_matches_euler_bernoulli():
+    n = 9                                       # 8 bonds, L / R_B = 20
+    spacing = 2 * R * (1 + 1e-4)
+    pos = np.stack([np.arange(n) * spacing, np.zeros(n), np.zeros(n)], 1)
+    kn, kt, rb = 1.0e9, 1.0e9, R
+    cfg = BondConfig(kn, kt, 1e30, 1e30, disk_radius_m=rb)
+    scene = particle_scene(pos, [R] * n, mats=(SOFT,), bonds=[[k, k + 1] for k in range(n - 1)], bond=cfg,
+                           local_damping=0.7, dt_fraction=0.5)
+    sim = Simulation(scene)
+    sim.set_kinematic([k == 0 for k in range(n)])      # clamped root sphere
+    i_b = math.pi * rb**4 / 4
+    length = (n - 1) * spacing
+    ei = kn * i_b * spacing                            # bending stiffness of the chain, N m^2
+    load = 1e-3 * 3 * ei / length**2                   # tip deflection of 0.1 % of the length
+    f_ext = np.zeros((n, 3))
+    f_ext[-1, 2] = -load
+    sim.set_external_force(f_ext)
+    expected = load * length**3 / (3 * ei)
+    # the shear deflection of the bonds adds L P / (kt A L_b) (Timoshenko)
+    expected += load * length / (kt * math.pi * rb**2 * spacing)
+    prev = None
+    for _ in range(400):
+        sim.step(500)
+        tip = -sim.state()["position"][-1, 2]
+        if prev is not None and abs(tip - prev) < 1e-6 * expected:
+            break
+        prev = tip
+    assert tip == pytest.approx(expected, rel=0.05)
