@@ -1,0 +1,368 @@
+"""`tdem run`: drive one Simulation to its end and write its outputs.
+
+Outputs (all written atomically; see ``tdem.io``):
+
+- ``walls.csv``: ``time_s,wall,fx_N,fy_N,fz_N`` — force exerted on each wall
+  by the particles, one row per wall per output interval;
+- ``curve.csv`` (when a wall has ``role = "loading"``):
+  ``time_s,displacement_mm,force_N,intact_bonds,kinetic_energy_J`` — the
+  loading platen's travel since first contact and the reaction on it;
+- ``curve.png``: force and intact bonds against displacement;
+- ``final_state.npz``: per-particle ``position, velocity, angular_velocity,
+  radius, material, region`` (and bond arrays when there are bonds);
+- ``summary.json``: counts, time step, throughput, rupture, quasi-static check;
+  ``"complete": false`` when the run was interrupted or blew up.
+
+Quasi-static indicator: the largest kinetic energy of the particles divided by
+the work the loading platen has done so far; above
+``output.quasi_static_warning_ratio`` the run warns that inertia is in the
+force (slow the platen, or lower the density scaling).
+"""
+from __future__ import annotations
+
+import json
+import signal
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from tdem import io as tio
+from tdem.errors import SceneError, SimulationAborted
+
+# a particle faster than this has blown up (m/s): nothing in a compression test
+# or a settling pile moves at a fraction of it
+RUNAWAY_SPEED_M_PER_S = 1.0e3
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("run", help="run a scene headless and write its outputs",
+                              description="Run a scene headless: progress on screen, outputs in --out.")
+    p.add_argument("scene", help="scene file (TOML)")
+    p.add_argument("--out", required=True, help="output folder (created)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a scene key, e.g. --set bond.disk_radius='0.8 mm' (repeatable)")
+    p.add_argument("--snapshots", type=int, default=None, metavar="N",
+                   help="save N snapshots for `tdem view RUN_DIR` (default: output.snapshots)")
+    p.add_argument("--vtk", type=int, default=None, metavar="N",
+                   help="write N VTU snapshots and a .pvd series for ParaView (default: output.vtk)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cli_run)
+
+
+def _cli_run(args) -> int:
+    from tdem.scene import load_scene
+
+    scene = load_scene(args.scene, args.overrides)
+    summary = run_scene(scene, args.out, progress=not args.quiet, snapshots=args.snapshots, vtk=args.vtk)
+    _print_summary(summary, args.out)
+    return 0 if summary.get("complete") else 3
+
+
+def run_scene_file(scene_path, out_dir, overrides=None, progress: bool = False) -> dict:
+    """Load, run and write one scene; the entry point of DOE sweeps."""
+    from tdem.scene import load_scene
+
+    scene = load_scene(scene_path, list(overrides or []))
+    return run_scene(scene, out_dir, progress=progress)
+
+
+class _Interrupted(Exception):
+    pass
+
+
+def run_scene(scene, out_dir, progress: bool = True, snapshots=None, vtk=None, simulation=None) -> dict:
+    """Run a loaded Scene to its end; return the summary (also in summary.json)."""
+    from tdem.engine.simulation import Simulation
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    # a previous summary would look like this run's result until the new one lands
+    (out / "summary.json").unlink(missing_ok=True)
+    t_build = time.perf_counter()
+    sim = simulation or Simulation(scene)
+    build_s = time.perf_counter() - t_build
+    recorder = Recorder(sim, out, snapshots=scene.output.snapshots if snapshots is None else snapshots,
+                        vtk=scene.output.vtk if vtk is None else vtk)
+
+    previous = {}
+
+    def on_term(signum, frame):  # SIGTERM behaves like Ctrl-C: flush and stop
+        raise KeyboardInterrupt
+
+    try:
+        previous[signal.SIGTERM] = signal.signal(signal.SIGTERM, on_term)
+    except ValueError:  # not the main thread (sweep worker threads)
+        pass
+    bar = None
+    error = None
+    t0 = time.perf_counter()
+    try:
+        total = sim._end_step
+        if progress and np.isfinite(total):
+            from tqdm import tqdm
+
+            bar = tqdm(total=int(total), unit="step", dynamic_ncols=True, file=sys.stderr,
+                       desc=f"{sim.n_particles} particles")
+        recorder.sample()
+        while not sim.finished:
+            done = sim.step(recorder.steps_to_next_sample())
+            if done == 0:
+                break
+            recorder.sample()
+            if bar is not None:
+                elapsed = time.perf_counter() - t0
+                bar.update(done)
+                bar.set_postfix_str(f"t={sim.time_s * 1e3:.3f} ms, "
+                                    f"{sim.n_particles * sim.steps / max(elapsed, 1e-9):.3g} particle-steps/s, "
+                                    f"bonds {recorder.last_intact}", refresh=False)
+    except KeyboardInterrupt:
+        error = "interrupted (Ctrl-C or SIGTERM)"
+    except SimulationAborted as exc:
+        error = str(exc)
+    finally:
+        if bar is not None:
+            bar.close()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    wall_time = time.perf_counter() - t0
+    summary = recorder.finish(wall_time_s=wall_time, build_time_s=build_s, error=error)
+    if error is not None:
+        if error.startswith("interrupted"):
+            raise KeyboardInterrupt
+        raise SimulationAborted(f"{error}; partial outputs in {out} are marked incomplete")
+    return summary
+
+
+class Recorder:
+    """Samples a running Simulation and writes every output of `tdem run`."""
+
+    def __init__(self, sim, out: Path, snapshots: int = 0, vtk: int = 0):
+        self.sim = sim
+        self.out = out
+        scene = sim.scene
+        cfg = scene.simulation
+        total_steps = sim._end_step
+        if not np.isfinite(total_steps):
+            raise SceneError(f"{scene.source_path or 'scene'}: nothing ends this run; set simulation.duration "
+                             "or give a wall role = \"loading\" with stop_displacement")
+        interval = cfg.output_interval_s or (total_steps * sim.dt_s / 200.0)
+        self.sample_every = max(1, int(round(interval / sim.dt_s)))
+        self.total_steps = int(total_steps)
+        self.wall_rows = []
+        self.curve_rows = []
+        self.ke_max = 0.0
+        self.work_J = 0.0
+        self.last_intact = sim.n_intact_bonds()
+        self.loading = sim._loading
+        self.n_snap = int(snapshots or 0)
+        self.n_vtk = int(vtk or 0)
+        self.snap_steps = self._marks(self.n_snap)
+        self.vtk_steps = self._marks(self.n_vtk)
+        self.snapshot_writer = None
+        self.vtk_entries = []
+        if self.n_snap:
+            from tdem.viewer.replay import SnapshotWriter
+
+            self.snapshot_writer = SnapshotWriter(out / "snapshots", sim)
+        self.initial_bonds = sim.n_bonds
+
+    def _marks(self, n: int) -> list:
+        if n <= 0:
+            return []
+        return sorted(set(int(round(k * self.total_steps / max(n - 1, 1))) for k in range(n)))
+
+    def steps_to_next_sample(self) -> int:
+        s = self.sim.steps
+        nxt = (s // self.sample_every + 1) * self.sample_every
+        for marks in (self.snap_steps, self.vtk_steps):
+            later = [m for m in marks if m > s]
+            if later:
+                nxt = min(nxt, later[0])
+        return max(1, min(nxt, self.total_steps) - s)
+
+    def sample(self) -> None:
+        sim = self.sim
+        t = sim.time_s
+        forces = sim.wall_forces_N()
+        ke = sim.kinetic_energy_J()
+        if not (np.all(np.isfinite(forces)) and np.isfinite(ke)):
+            raise SimulationAborted(self._blowup("forces or energies became NaN/inf"))
+        vmax = float(np.sqrt(2.0 * ke / float(np.min(sim.mass_kg))))
+        if vmax > RUNAWAY_SPEED_M_PER_S:
+            st = sim.state()
+            speed = np.linalg.norm(st["velocity"], axis=1)
+            if speed.max() > RUNAWAY_SPEED_M_PER_S:
+                raise SimulationAborted(self._blowup(f"a particle reached {speed.max():.3g} m/s"))
+        if sim.steps % self.sample_every == 0 or sim.steps >= self.total_steps or sim.steps == 0:
+            for k, name in enumerate(sim.wall_names):
+                self.wall_rows.append((t, name, *forces[k]))
+            if self.loading is not None:
+                disp = sim.loading_displacement_m()
+                f = sim.loading_force_N()
+                intact = sim.n_intact_bonds()
+                if self.curve_rows:
+                    d_prev, f_prev = self.curve_rows[-1][1] * 1e-3, self.curve_rows[-1][2]
+                    self.work_J += 0.5 * (f + f_prev) * (disp - d_prev)
+                self.ke_max = max(self.ke_max, ke)
+                self.curve_rows.append((t, disp * 1e3, f, intact, ke))
+                self.last_intact = intact
+        if sim.steps in self.snap_steps and self.snapshot_writer is not None:
+            self.snapshot_writer.write(sim, displacement_mm=sim.loading_displacement_m() * 1e3,
+                                       force_N=sim.loading_force_N())
+        if sim.steps in self.vtk_steps:
+            from tdem.vtk import walls_from_sim, write_vtu_snapshot
+
+            self.vtk_entries.append(write_vtu_snapshot(self.out / "vtk", len(self.vtk_entries), t, sim.state(),
+                                                       sim.bonds() if sim.n_bonds else None, walls_from_sim(sim)))
+
+    def _blowup(self, what: str) -> str:
+        sim = self.sim
+        return (f"numerical blow-up at step {sim.steps} (t = {sim.time_s:.4g} s): {what}; likely causes: a time "
+                f"step too large for the stiffest contact or bond (dt = {sim.dt_s:.3g} s, Rayleigh "
+                f"{sim.rayleigh_dt_s:.3g} s, bond {sim.bond_dt_s:.3g} s), a stiffness far above the material's, or "
+                "particles overlapping at the start")
+
+    def finish(self, wall_time_s: float, build_time_s: float, error=None) -> dict:
+        sim = self.sim
+        scene = sim.scene
+        out = self.out
+        complete = error is None
+        tio.write_csv(out / "walls.csv", ["time_s", "wall", "fx_N", "fy_N", "fz_N"], self.wall_rows)
+        st = sim.state()
+        arrays = dict(st)
+        if sim.n_bonds:
+            b = sim.bonds()
+            arrays.update(bond_i=b.i, bond_j=b.j, bond_intact=b.intact, bond_break_mode=b.break_mode,
+                          bond_break_time_s=b.break_time_s, bond_normal_ratio=b.normal_ratio,
+                          bond_shear_ratio=b.shear_ratio)
+        tio.write_npz(out / "final_state.npz", **arrays)
+        summary = {
+            "complete": complete,
+            "error": error,
+            "scene": str(scene.source_path) if scene.source_path else None,
+            "scene_hash": _scene_hash(scene),
+            "backend": "cuda" if sim.arch == "cuda" else "cpu",
+            "arch": sim.arch,
+            "precision": scene.simulation.precision,
+            "n_particles": sim.n_particles,
+            "n_walls": sim.n_walls,
+            "steps": sim.steps,
+            "simulated_time_s": sim.time_s,
+            "dt_s": sim.dt_s,
+            "rayleigh_dt_s": sim.rayleigh_dt_s,
+            "bond_dt_s": sim.bond_dt_s if np.isfinite(sim.bond_dt_s) else None,
+            "build_time_s": build_time_s,
+            "wall_time_s": wall_time_s,
+            "particle_steps_per_s": sim.n_particles * sim.steps / max(wall_time_s, 1e-12),
+            "neighbour_rebuilds": sim.n_rebuilds,
+        }
+        stalk = sim.assembly.info.get("stalk")
+        if stalk:
+            summary["stalk"] = {k: v for k, v in stalk.items() if not isinstance(v, (list, dict))}
+            summary["solid_fraction"] = stalk.get("pith_solid_fraction")
+        if sim.n_bonds or scene.bond is not None:
+            b = sim.bonds()
+            modes = {name: int(np.count_nonzero(b.break_mode == code)) for code, name in
+                     ((1, "tensile"), (2, "shear"), (3, "separation"))}
+            summary.update(n_bonds=len(b), n_bonds_broken=int(np.count_nonzero(~b.intact)),
+                           bonds_per_particle=2.0 * len(b) / sim.n_particles, bonds_broken_by_mode=modes)
+        if self.loading is not None:
+            tio.write_csv(out / "curve.csv",
+                          ["time_s", "displacement_mm", "force_N", "intact_bonds", "kinetic_energy_J"],
+                          self.curve_rows)
+            summary.update(self._curve_summary())
+            if self.curve_rows:
+                _plot_curve(self.curve_rows, summary, out / "curve.png")
+        if self.snapshot_writer is not None:
+            self.snapshot_writer.close()
+        if self.vtk_entries:
+            from tdem.vtk import write_pvd
+
+            write_pvd(out / "vtk", self.vtk_entries)
+        tio.write_json(out / "summary.json", summary)
+        return summary
+
+    def _curve_summary(self) -> dict:
+        from tdem.measure.curve import find_rupture, initial_stiffness
+
+        scene = self.sim.scene
+        rows = np.array([r[:3] for r in self.curve_rows], float) if self.curve_rows else np.zeros((0, 3))
+        res = {"rupture_force_N": None, "rupture_displacement_mm": None,
+               "peak_force_N": float(rows[:, 2].max()) if len(rows) else None,
+               "rupture_drop_fraction": scene.output.rupture_drop_fraction}
+        touched = rows[rows[:, 1] > 0] if len(rows) else rows
+        if len(touched) >= 3:
+            rup = find_rupture(touched[:, 1], touched[:, 2], drop_fraction=scene.output.rupture_drop_fraction)
+            if rup is not None:
+                res["rupture_force_N"] = float(rup.force_N)
+                res["rupture_displacement_mm"] = float(rup.displacement_mm)
+            try:
+                res["initial_stiffness_N_per_mm"] = float(initial_stiffness(touched[:, 1], touched[:, 2]))
+            except ValueError:
+                res["initial_stiffness_N_per_mm"] = None
+        ratio = self.ke_max / self.work_J if self.work_J > 0 else None
+        res["platen_work_J"] = self.work_J
+        res["peak_kinetic_energy_J"] = self.ke_max
+        res["quasi_static_ratio"] = ratio
+        limit = scene.output.quasi_static_warning_ratio
+        res["quasi_static_warning"] = None
+        if ratio is not None and ratio > limit:
+            res["quasi_static_warning"] = (f"peak kinetic energy is {ratio:.2%} of the platen work (limit "
+                                           f"{limit:.0%}): inertia is in the force; slow the platen or reduce "
+                                           "simulation.density_scale")
+        return res
+
+
+def _scene_hash(scene):
+    try:
+        from tdem.scene import scene_hash
+
+        return scene_hash(scene)
+    except Exception:  # a scene built in code has no document to hash
+        return None
+
+
+def _plot_curve(rows, summary, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    arr = np.array([r[1:4] for r in rows], float)
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    ax.plot(arr[:, 0], arr[:, 1], color="tab:blue", lw=1.5, label="platen force")
+    ax.set_xlabel("platen displacement since first contact (mm)")
+    ax.set_ylabel("force (N)", color="tab:blue")
+    if summary.get("rupture_force_N") is not None:
+        ax.plot([summary["rupture_displacement_mm"]], [summary["rupture_force_N"]], "o", color="tab:red",
+                label=f"rupture {summary['rupture_force_N']:.2f} N at {summary['rupture_displacement_mm']:.2f} mm")
+    ax2 = ax.twinx()
+    ax2.plot(arr[:, 0], arr[:, 2], color="tab:gray", lw=1.0, ls="--", label="intact bonds")
+    ax2.set_ylabel("intact bonds (count)", color="tab:gray")
+    lines = ax.get_legend_handles_labels()
+    lines2 = ax2.get_legend_handles_labels()
+    ax.legend(lines[0] + lines2[0], lines[1] + lines2[1], loc="upper left", fontsize=8)
+    ax.set_title("diametral compression")
+    ax.grid(alpha=0.3)
+    tio.write_png(fig, path)
+    plt.close(fig)
+
+
+def _print_summary(summary: dict, out) -> None:
+    lines = [f"{summary['n_particles']} particles, {summary['steps']} steps of {summary['dt_s']:.3g} s "
+             f"in {summary['wall_time_s']:.1f} s ({summary['particle_steps_per_s']:.3g} particle-steps/s, "
+             f"{summary['backend']})"]
+    if "n_bonds" in summary:
+        lines.append(f"bonds: {summary['n_bonds']} ({summary['bonds_per_particle']:.2f} per particle), "
+                     f"{summary['n_bonds_broken']} broken")
+    if "rupture_force_N" in summary:
+        if summary["rupture_force_N"] is not None:
+            lines.append(f"rupture: {summary['rupture_force_N']:.2f} N at {summary['rupture_displacement_mm']:.3f} mm")
+        else:
+            lines.append(f"no rupture found (peak force {summary['peak_force_N'] or 0:.2f} N)")
+        if summary.get("quasi_static_warning"):
+            lines.append("warning: " + summary["quasi_static_warning"])
+    lines.append(f"outputs in {out}")
+    print("\n".join(lines))
