@@ -125,9 +125,10 @@ class Simulation:
         if pairs is not None and len(pairs):
             b = self.scene.bond
             i, j = pairs[:, 0], pairs[:, 1]
+            stiffer = max(1.0, b.cortex_stiffness_factor)
             dt_b = timestep.bond_step_s(self.mass_kg[i], self.mass_kg[j], self.inertia_kg_m2[i],
-                                        self.inertia_kg_m2[j], b.normal_stiffness_per_area_N_per_m3,
-                                        b.shear_stiffness_per_area_N_per_m3, self._bond_disk_radius(pairs))
+                                        self.inertia_kg_m2[j], stiffer * b.normal_stiffness_per_area_N_per_m3,
+                                        stiffer * b.shear_stiffness_per_area_N_per_m3, self._bond_disk_radius(pairs))
         self.rayleigh_dt_s = dt_r
         self.bond_dt_s = dt_b
         critical = min(dt_r, dt_b)
@@ -229,7 +230,7 @@ class Simulation:
         s.b_sigc.from_numpy(padded(params["critical_normal_stress_Pa"], f))
         s.b_tauc.from_numpy(padded(params["critical_shear_stress_Pa"], f))
         s.b_damp.from_numpy(padded(params["damping_ratio"], f))
-        s.b_sep.from_numpy(padded(b.contact_radius_factor * (r[i] + r[j]), f))
+        s.b_sep.from_numpy(padded(params["separation_distance_m"], f))
         s.b_n.from_numpy(padded(normal, f))
         s.b_state.from_numpy(np.zeros(s.B, np.int32))
         s.b_time.from_numpy(np.full(s.B, np.nan, f))
@@ -249,16 +250,35 @@ class Simulation:
         self._bonds_formed = True
 
     def bond_parameters(self, pairs: np.ndarray) -> dict:
-        """Per-bond parameters (arrays over the bonds); extensions may override this."""
+        """Per-bond parameters (arrays over the bonds).
+
+        A bond joining two cortex spheres takes the cortex stiffness and strength
+        factors; every bond's strength (critical stresses and the separation
+        margin ``contact_radius_factor - 1``) is then multiplied by a lognormal
+        factor of mean 1 and coefficient of variation ``strength_scatter``,
+        drawn from the scene's seed so a run is reproducible.
+        """
         b = self.scene.bond
         m = len(pairs)
+        r = self.assembly.radius
+        region = self.assembly.region
+        cortex = (region[pairs[:, 0]] == 1) & (region[pairs[:, 1]] == 1) if m else np.zeros(0, bool)
+        stiffness = np.where(cortex, b.cortex_stiffness_factor, 1.0)
+        strength = np.where(cortex, b.cortex_strength_factor, 1.0)
+        if b.strength_scatter > 0.0 and m:
+            rng = np.random.default_rng([int(self.scene.simulation.seed), 0x5EED_B0D])
+            s2 = np.log1p(b.strength_scatter**2)
+            strength = strength * rng.lognormal(-0.5 * s2, np.sqrt(s2), m)
+        margin = (b.contact_radius_factor - 1.0) * strength
         return {
             "disk_radius_m": self._bond_disk_radius(pairs),
-            "normal_stiffness_per_area_N_per_m3": np.full(m, b.normal_stiffness_per_area_N_per_m3),
-            "shear_stiffness_per_area_N_per_m3": np.full(m, b.shear_stiffness_per_area_N_per_m3),
-            "critical_normal_stress_Pa": np.full(m, b.critical_normal_stress_Pa),
-            "critical_shear_stress_Pa": np.full(m, b.critical_shear_stress_Pa),
+            "normal_stiffness_per_area_N_per_m3": b.normal_stiffness_per_area_N_per_m3 * stiffness,
+            "shear_stiffness_per_area_N_per_m3": b.shear_stiffness_per_area_N_per_m3 * stiffness,
+            "critical_normal_stress_Pa": b.critical_normal_stress_Pa * strength,
+            "critical_shear_stress_Pa": b.critical_shear_stress_Pa * strength,
+            "separation_distance_m": (1.0 + margin) * (r[pairs[:, 0]] + r[pairs[:, 1]]),
             "damping_ratio": np.full(m, b.damping_ratio),
+            "is_cortex": cortex,
         }
 
     def _check_overflow(self):

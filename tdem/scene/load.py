@@ -229,6 +229,9 @@ BOND = Table({
     "formation_time": Q("formation_time_s", "s", NON_NEGATIVE),
     "break_on_separation": B("break_on_separation"),
     "damping_ratio": Q("damping_ratio", "dimensionless", NON_NEGATIVE),
+    "cortex_stiffness_factor": Q("cortex_stiffness_factor", "dimensionless", POSITIVE),
+    "cortex_strength_factor": Q("cortex_strength_factor", "dimensionless", POSITIVE),
+    "strength_scatter": Q("strength_scatter", "dimensionless", NON_NEGATIVE),
 }, "[bond]")
 
 WALL = Table({

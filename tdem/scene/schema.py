@@ -127,6 +127,12 @@ class BondConfig:
     break_on_separation: bool = False
     # viscous damping of the bond springs, as a ratio of critical damping (0 = off)
     damping_ratio: float = 0.0
+    # bonds between two cortex spheres: stiffness (S_n, S_t) and strength (critical
+    # stresses and the separation margin factor - 1) multiplied by these
+    cortex_stiffness_factor: float = 1.0
+    cortex_strength_factor: float = 1.0
+    # coefficient of variation of a per-bond strength multiplier (lognormal, mean 1)
+    strength_scatter: float = 0.0
 
 
 @dataclass(frozen=True)
