@@ -27,18 +27,18 @@ def ensure_runtime(backend: str = "cpu", precision: str = "f64", threads: int | 
         return _current[1]
 
     fp = ti.f64 if precision == "f64" else ti.f32
-    kwargs = dict(default_fp=fp, default_ip=ti.i32, random_seed=0, log_level=ti.WARN)
+    # IEEE arithmetic everywhere: fast-math lets the compiler reorder floating
+    # point differently in the serial and the parallel kernels, and results then
+    # differ in the last bits (f64 on CUDA needs it too)
+    kwargs = dict(default_fp=fp, default_ip=ti.i32, random_seed=0, log_level=ti.WARN, fast_math=False)
     if threads:
         kwargs["cpu_max_num_threads"] = int(threads)
     if backend == "cpu":
         arch = ti.cpu
     elif backend == "cuda":
         arch = ti.cuda
-        # f64 atomics and transcendental functions must stay IEEE on the GPU
-        kwargs["fast_math"] = False
     else:  # auto
         arch = ti.gpu
-        kwargs["fast_math"] = False
     ti.init(arch=arch, **kwargs)
     used = ti.lang.impl.current_cfg().arch.name
     if backend == "cuda" and used != "cuda":

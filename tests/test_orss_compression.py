@@ -1,0 +1,80 @@
+"""The paper's test on the mini ORSS scene: compression, rupture, determinism.
+
+The mini scene (a 3.6 mm stalk segment) is compressed past rupture. The run
+must break bonds, show a first peak followed by a sharp drop, and give the
+same numbers bit for bit when rerun: in-process (serial stepping), and in
+fresh processes stepping in parallel on 1 and on 2 threads.
+"""
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+MINI = ROOT / "scenes" / "orss_mini.toml"
+SHORT = ['walls.1.stop_displacement="3.2 mm"']
+# timings vary; the scene hash covers the overrides that pick the stepping mode
+VOLATILE = {"wall_time_s", "build_time_s", "particle_steps_per_s", "scene", "scene_hash"}
+
+
+@pytest.fixture(scope="module")
+def mini_run(tmp_path_factory):
+    from tdem.run import run_scene_file
+
+    out = tmp_path_factory.mktemp("mini")
+    summary = run_scene_file(MINI, out, overrides=SHORT)
+    return out, summary
+
+
+def test_mini_compresses_breaks_bonds_and_ruptures(mini_run):
+    out, s = mini_run
+    assert s["complete"]
+    assert s["n_bonds"] > 1000
+    assert 0 < s["n_bonds_broken"] < s["n_bonds"]
+    # with the paper's stiffness per area no bond reaches its critical stress: they part (physics.md)
+    assert s["bonds_broken_by_mode"]["separation"] == s["n_bonds_broken"]
+    assert s["rupture_force_N"] is not None and s["rupture_force_N"] > 0
+    curve = np.genfromtxt(out / "curve.csv", delimiter=",", names=True)
+    f, d = curve["force_N"], curve["displacement_mm"]
+    k = int(np.argmin(np.abs(d - s["rupture_displacement_mm"])))
+    # a first peak followed by a drop of at least the documented fraction
+    assert f[k:].min() <= (1 - s["rupture_drop_fraction"]) * s["rupture_force_N"]
+    assert f[:k + 1].max() == pytest.approx(s["rupture_force_N"], rel=1e-9)
+    # bonds are lost mostly after the platen starts loading the stalk, not at formation
+    intact = curve["intact_bonds"]
+    assert intact[0] == s["n_bonds"]
+    assert intact[d < 0.2 * s["rupture_displacement_mm"]].min() > 0.97 * s["n_bonds"]
+    # the platen's reaction equals minus the wall force the run recorded
+    walls = np.genfromtxt(out / "walls.csv", delimiter=",", names=True, dtype=None, encoding="utf-8")
+    top = walls[walls["wall"] == "top"]
+    np.testing.assert_allclose(top["fz_N"], curve["force_N"], rtol=1e-12, atol=1e-12)
+    assert (out / "curve.png").stat().st_size > 1000
+    assert s["quasi_static_ratio"] is not None
+
+
+def _run_subprocess(out, extra):
+    env = dict(os.environ)
+    cmd = [sys.executable, "-m", "tdem", "run", str(MINI), "--out", str(out), "--quiet"]
+    for o in SHORT + extra:
+        cmd += ["--set", o]
+    res = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
+    assert res.returncode == 0, res.stderr[-2000:]
+    return json.loads((out / "summary.json").read_text())
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_mini_is_bitwise_reproducible_serial_and_parallel(mini_run, tmp_path, threads):
+    out, ref = mini_run
+    got = _run_subprocess(tmp_path, ["simulation.serial_below_particles=0", f"simulation.threads={threads}"])
+    for key in set(ref) - VOLATILE:
+        if key == "stalk":
+            continue
+        assert got[key] == ref[key], key
+    a = np.load(out / "final_state.npz")
+    b = np.load(tmp_path / "final_state.npz")
+    for name in a.files:
+        np.testing.assert_array_equal(a[name], b[name], err_msg=name)
