@@ -80,12 +80,6 @@ def run_scene(scene, out_dir, progress: bool = True, snapshots=None, vtk=None, s
     out.mkdir(parents=True, exist_ok=True)
     # a previous summary would look like this run's result until the new one lands
     (out / "summary.json").unlink(missing_ok=True)
-    t_build = time.perf_counter()
-    sim = simulation or Simulation(scene)
-    build_s = time.perf_counter() - t_build
-    recorder = Recorder(sim, out, snapshots=scene.output.snapshots if snapshots is None else snapshots,
-                        vtk=scene.output.vtk if vtk is None else vtk)
-
     previous = {}
 
     def on_term(signum, frame):  # SIGTERM behaves like Ctrl-C: flush and stop
@@ -95,6 +89,17 @@ def run_scene(scene, out_dir, progress: bool = True, snapshots=None, vtk=None, s
         previous[signal.SIGTERM] = signal.signal(signal.SIGTERM, on_term)
     except ValueError:  # not the main thread (sweep worker threads)
         pass
+    try:
+        t_build = time.perf_counter()
+        sim = simulation or Simulation(scene)
+        build_s = time.perf_counter() - t_build
+        recorder = Recorder(sim, out, snapshots=scene.output.snapshots if snapshots is None else snapshots,
+                            vtk=scene.output.vtk if vtk is None else vtk)
+    except BaseException:
+        # interrupted or failed before the first step: nothing was computed, nothing is written
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        raise
     bar = None
     error = None
     t0 = time.perf_counter()

@@ -50,7 +50,7 @@ def run_wall_impact(v_normal, v_tangential=0.0, restitution=1.0, friction=0.0, r
     # strongly damped contacts last up to ~1.6 t_c
     for _ in range(int((3.0 * t_c + gap / v_normal) / dt) + 10):
         sim.step(1)
-        z = sim.state()["position"][0, 2]
+        z = sim.positions_m()[0, 2]
         delta = r - z
         if record:
             overlaps.append(delta)
@@ -98,7 +98,7 @@ def test_elastic_sphere_sphere_unequal_radii_matches_hertz():
     overlaps, in_contact = [], False
     for _ in range(5000):
         sim.step(1)
-        x = sim.state()["position"]
+        x = sim.positions_m()
         d = r1 + r2 - np.linalg.norm(x[1] - x[0])
         overlaps.append(d)
         if d > 0:

@@ -361,6 +361,10 @@ class Simulation:
             "region": self.assembly.region.copy(),
         }
 
+    def positions_m(self) -> np.ndarray:
+        """(N, 3) particle centres; cheaper than state() when only positions are needed."""
+        return self.s.x.to_numpy().astype(float)
+
     def wall_forces_N(self) -> np.ndarray:
         """(n_walls, 3): force exerted on each wall by the particles."""
         if self.n_walls == 0:
