@@ -1,0 +1,450 @@
+"""Random dense packing of the pith: radii, region, and overlap relaxation.
+
+The pith is the stalk's core inside the cortex ring. Its spheres follow two
+normal radius distributions (each truncated to mean +- 3 sd) mixed by number
+or by solid volume, in the amount that fills the region to a target solid
+fraction, and must end with (near) zero overlap, because an overlap present
+when the bonds form is a pre-load the Hertz law releases in the first steps
+(physics.md, "Packing before bonding").
+
+Packing method (a collective-rearrangement / soft-sphere quench):
+
+1. draw the radii for the target solid volume;
+2. place the centres uniformly at random in the region, with the radii
+   scaled down so the start is loose;
+3. minimise the harmonic overlap energy sum(overlap^2) / 2 with FIRE
+   (Bitzek et al. 2006, Phys. Rev. Lett. 97, 170201) while the radii grow
+   back to full size; the boundary is a hard constraint (centres projected
+   back inside after every step);
+4. stop when the largest overlap, over the smaller radius of the pair, is
+   below the tolerance, and check that with a fresh neighbour search.
+
+Below the jamming fraction (about 0.64 in bulk for these size ratios, less
+in a narrow region, whose walls and ends pack loosely) the energy reaches
+zero, so the quench ends overlap-free; above it the overlaps stop shrinking
+and :class:`PackingFailed` is raised. Measured with the paper's stalk
+(15 mm, 1.8 mm cortex, 19.8 mm long, pith radii 0.2/0.3 mm): 0.58 and 0.62
+pack, 0.64 does not; with pith radii 0.45/0.65 mm, 0.60 packs and 0.61 does
+not, and a 5.4 mm long piece is marginal at 0.58. The paper's pith
+fraction near 0.7 (physics.md) is out of reach of any random packing.
+
+The region is a cylinder of length L along local z, ``z in [0, L]``, whose
+section is the part of the stalk ellipse (semi-axes a, b; a circle when
+a == b) farther than ``inset`` from the stalk surface. A sphere of radius r
+is inside when its centre is at least ``inset + r`` from the surface and
+``r <= z <= L - r``. For the stalk, ``inset`` is the cortex thickness as
+built (2 r3), so the region is exactly the space the cortex spheres leave
+and no pith sphere can touch a cortex sphere.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import sparse
+
+from tdem.build.bonds import pairs_within
+
+
+class PackingFailed(Exception):
+    """The quench stopped without reaching the overlap tolerance."""
+
+    def __init__(self, message: str, max_overlap_ratio: float, iterations: int):
+        super().__init__(message)
+        self.max_overlap_ratio = max_overlap_ratio
+        self.iterations = iterations
+
+
+# --------------------------------------------------------------------------- radii
+
+
+def truncated_normal(rng: np.random.Generator, mean: float, sd: float, n: int) -> np.ndarray:
+    """n draws of N(mean, sd) truncated to [mean - 3 sd, mean + 3 sd] (by rejection)."""
+    if sd <= 0.0:
+        return np.full(n, float(mean))
+    out = rng.normal(mean, sd, n)
+    bad = np.abs(out - mean) > 3.0 * sd
+    while np.any(bad):
+        out[bad] = rng.normal(mean, sd, int(np.count_nonzero(bad)))
+        bad = np.abs(out - mean) > 3.0 * sd
+    return out
+
+
+def _sphere_volume(r):
+    return (4.0 / 3.0) * math.pi * np.asarray(r, dtype=np.float64) ** 3
+
+
+def _take_until(volumes: np.ndarray, target: float) -> int:
+    """How many leading spheres bring the volume closest to ``target``."""
+    cum = np.cumsum(volumes)
+    k = int(np.searchsorted(cum, target))  # cum[k] >= target
+    if k >= len(cum):
+        return len(cum)
+    below = cum[k - 1] if k > 0 else 0.0
+    return k if (target - below) < (cum[k] - target) else k + 1
+
+
+def draw_bimodal_radii(rng, modes, fraction_by: str, target_volume_m3: float):
+    """Radii and mode index (1, 2, ...) for ``target_volume_m3`` of solid.
+
+    ``modes`` is a sequence of (mean_m, sd_m, fraction); fractions are
+    normalised to sum 1. ``fraction_by`` "number": each sphere picks its
+    mode with probability fraction; "volume": each mode gets that share of
+    the solid volume. The total volume is the target to within one sphere.
+    """
+    fractions = np.array([m[2] for m in modes], dtype=np.float64)
+    fractions = fractions / fractions.sum()
+    mean_volumes = []
+    for mean, sd, _ in modes:
+        # E[r^3] of a normal, close enough for a batch size estimate
+        mean_volumes.append((4.0 / 3.0) * math.pi * (mean**3 + 3.0 * mean * sd**2))
+    if fraction_by == "number":
+        v_mean = float(np.dot(fractions, mean_volumes))
+        radii = np.empty(0)
+        mode = np.empty(0, dtype=np.int8)
+        while True:
+            batch = max(16, int(1.1 * (target_volume_m3 - _sphere_volume(radii).sum()) / v_mean) + 16)
+            pick = rng.choice(len(modes), size=batch, p=fractions)
+            r = np.empty(batch)
+            for k, (mean, sd, _) in enumerate(modes):
+                sel = pick == k
+                r[sel] = truncated_normal(rng, mean, sd, int(np.count_nonzero(sel)))
+            radii = np.concatenate([radii, r])
+            mode = np.concatenate([mode, (pick + 1).astype(np.int8)])
+            if _sphere_volume(radii).sum() >= target_volume_m3:
+                break
+        n = _take_until(_sphere_volume(radii), target_volume_m3)
+        return radii[:n], mode[:n]
+    if fraction_by == "volume":
+        parts_r, parts_m = [], []
+        for k, (mean, sd, _) in enumerate(modes):
+            goal = fractions[k] * target_volume_m3
+            if goal <= 0.0:
+                continue
+            r = np.empty(0)
+            while _sphere_volume(r).sum() < goal:
+                batch = max(16, int(1.1 * (goal - _sphere_volume(r).sum()) / mean_volumes[k]) + 16)
+                r = np.concatenate([r, truncated_normal(rng, mean, sd, batch)])
+            n = _take_until(_sphere_volume(r), goal)
+            parts_r.append(r[:n])
+            parts_m.append(np.full(n, k + 1, dtype=np.int8))
+        radii = np.concatenate(parts_r)
+        mode = np.concatenate(parts_m)
+        # interleave the modes so array order carries no size information
+        order = rng.permutation(len(radii))
+        return radii[order], mode[order]
+    raise ValueError(f"fraction_by must be 'number' or 'volume', not {fraction_by!r}")
+
+
+# --------------------------------------------------------------------------- region
+
+
+def ellipse_perimeter(a: float, b: float) -> float:
+    """Exact perimeter (Gauss-Kummer series, converged to machine precision)."""
+    if a == b:
+        return 2.0 * math.pi * a
+    h = ((a - b) / (a + b)) ** 2
+    total, term, n = 1.0, 1.0, 0
+    while True:
+        n += 1
+        # binomial(1/2, n)^2 h^n
+        c = math.comb(2 * n, n) / (4.0**n) / (2 * n - 1)
+        term = c * c * h**n
+        total += term
+        if term < 1e-17 * total or n > 200:
+            break
+    return math.pi * (a + b) * total
+
+
+def closest_point_on_ellipse(x, y, a: float, b: float):
+    """Closest point (qx, qy) on the ellipse (a cos t, b sin t) and its t.
+
+    A 64-angle scan picks the right branch (points near the centre see more
+    than one normal), then Newton on d/dt |p - q(t)|^2 = 0 polishes it.
+    """
+    x = np.asarray(x, dtype=np.float64)
+    y = np.asarray(y, dtype=np.float64)
+    grid = np.linspace(0.0, 2.0 * math.pi, 64, endpoint=False)
+    d2 = (a * np.cos(grid)[None, :] - x[:, None]) ** 2 + (b * np.sin(grid)[None, :] - y[:, None]) ** 2
+    t = grid[np.argmin(d2, axis=1)]
+    step_cap = 2.0 * math.pi / 64
+    for _ in range(12):
+        s, c = np.sin(t), np.cos(t)
+        g = (b * b - a * a) * s * c + a * x * s - b * y * c
+        gp = (b * b - a * a) * (c * c - s * s) + a * x * c + b * y * s
+        gp = np.where(np.abs(gp) < 1e-300, 1e-300, gp)
+        t = t - np.clip(g / gp, -step_cap, step_cap)
+    return a * np.cos(t), b * np.sin(t), t
+
+
+@dataclass(frozen=True)
+class PithRegion:
+    """Stalk section (semi-axes a, b) less an ``inset`` band, z in [0, length]."""
+
+    a: float
+    b: float
+    inset: float
+    length: float
+
+    @property
+    def is_circle(self) -> bool:
+        return self.a == self.b
+
+    @property
+    def section_area_m2(self) -> float:
+        # Steiner's formula for the inner parallel set of a convex region,
+        # exact while the inset is below the smallest radius of curvature
+        p = ellipse_perimeter(self.a, self.b)
+        return math.pi * self.a * self.b - p * self.inset + math.pi * self.inset**2
+
+    @property
+    def volume_m3(self) -> float:
+        return self.section_area_m2 * self.length
+
+    @property
+    def min_curvature_radius_m(self) -> float:
+        lo, hi = min(self.a, self.b), max(self.a, self.b)
+        return lo * lo / hi
+
+    def depth(self, xy: np.ndarray) -> np.ndarray:
+        """Distance of each point from the stalk surface, positive inside."""
+        xy = np.asarray(xy, dtype=np.float64)
+        if self.is_circle:
+            return self.a - np.hypot(xy[:, 0], xy[:, 1])
+        qx, qy, _ = closest_point_on_ellipse(xy[:, 0], xy[:, 1], self.a, self.b)
+        d = np.hypot(xy[:, 0] - qx, xy[:, 1] - qy)
+        inside = (xy[:, 0] / self.a) ** 2 + (xy[:, 1] / self.b) ** 2 <= 1.0
+        return np.where(inside, d, -d)
+
+    def project(self, x: np.ndarray, r: np.ndarray) -> np.ndarray:
+        """Move centres that stick out back onto the boundary, in place.
+
+        Returns the mask of moved centres.
+        """
+        need = self.inset + r
+        if self.is_circle:
+            rho = np.hypot(x[:, 0], x[:, 1])
+            limit = self.a - need
+            out = rho > limit
+            if np.any(out):
+                k = limit[out] / rho[out]
+                x[out, 0] *= k
+                x[out, 1] *= k
+        else:
+            # (1 - F) b is a lower bound of the depth of a point on the
+            # scaled ellipse F (the section holds the disc of radius b and is
+            # convex), so only a thin shell needs the exact distance
+            f = np.sqrt((x[:, 0] / self.a) ** 2 + (x[:, 1] / self.b) ** 2)
+            cand = np.flatnonzero((1.0 - f) * min(self.a, self.b) < need)
+            out = np.zeros(len(x), dtype=bool)
+            if cand.size:
+                px, py = x[cand, 0], x[cand, 1]
+                qx, qy, t = closest_point_on_ellipse(px, py, self.a, self.b)
+                d = np.hypot(px - qx, py - qy)
+                inside = (px / self.a) ** 2 + (py / self.b) ** 2 <= 1.0
+                depth = np.where(inside, d, -d)
+                bad = depth < need[cand]
+                if np.any(bad):
+                    idx = cand[bad]
+                    nx, ny = self.b * np.cos(t[bad]), self.a * np.sin(t[bad])
+                    nn = np.hypot(nx, ny)
+                    x[idx, 0] = qx[bad] - need[idx] * nx / nn
+                    x[idx, 1] = qy[bad] - need[idx] * ny / nn
+                    out[idx] = True
+        low = x[:, 2] < r
+        high = x[:, 2] > self.length - r
+        x[low, 2] = r[low]
+        x[high, 2] = self.length - r[high]
+        return out | low | high
+
+    def sample(self, rng: np.random.Generator, r: np.ndarray) -> np.ndarray:
+        """Uniform random centres inside the region for radii r."""
+        n = len(r)
+        need = self.inset + r
+        u = rng.random(n)
+        phi = rng.random(n) * 2.0 * math.pi
+        rad = np.sqrt(u)
+        x = np.empty((n, 3))
+        x[:, 0] = (self.a - need) * rad * np.cos(phi)
+        x[:, 1] = (self.b - need) * rad * np.sin(phi)
+        x[:, 2] = r + rng.random(n) * (self.length - 2.0 * r)
+        self.project(x, r)
+        return x
+
+
+# --------------------------------------------------------------------------- quench
+
+
+class _PairList:
+    """Candidate pairs with a sparse incidence matrix B (+1 at j, -1 at i).
+
+    B @ x gives every pair's x_j - x_i and B.T @ f scatters pair forces to
+    both spheres with opposite signs: two C-level sparse products instead
+    of fancy indexing and bincounts, about twice as fast.
+    """
+
+    def __init__(self, pairs: np.ndarray, r: np.ndarray, n: int):
+        m = len(pairs)
+        rows = np.repeat(np.arange(m), 2)
+        data = np.tile(np.array([-1.0, 1.0]), m)
+        self.b = sparse.csr_matrix((data, (rows, pairs.ravel())), shape=(m, n))
+        self.bt = self.b.T.tocsr()
+        self.r_sum = r[pairs[:, 0]] + r[pairs[:, 1]]
+        self.r_min = np.minimum(r[pairs[:, 0]], r[pairs[:, 1]])
+        self.n = n
+
+    def forces(self, x: np.ndarray, s: float):
+        """Harmonic overlap forces (unit stiffness) and the largest overlap ratio."""
+        if self.r_sum.size == 0:
+            return np.zeros((self.n, 3)), 0.0
+        dx = self.b @ x
+        d = np.sqrt(np.einsum("ij,ij->i", dx, dx))
+        delta = s * self.r_sum - d
+        push = np.maximum(delta, 0.0) / np.where(d > 0.0, d, 1e-300)
+        f = self.bt @ (dx * push[:, None])
+        ratio = float(np.max(delta / (s * self.r_min)))
+        return f, max(ratio, 0.0)
+
+
+def max_overlap_ratio(x: np.ndarray, r: np.ndarray) -> tuple:
+    """(largest overlap m, largest overlap over the smaller radius) among all pairs."""
+    if len(r) < 2:
+        return 0.0, 0.0
+    pairs = pairs_within(x, r, 1.0, 0.0, sort=False)
+    if pairs.size == 0:
+        return 0.0, 0.0
+    i, j = pairs[:, 0], pairs[:, 1]
+    delta = r[i] + r[j] - np.linalg.norm(x[i] - x[j], axis=1)
+    ratio = delta / np.minimum(r[i], r[j])
+    return max(0.0, float(delta.max())), max(0.0, float(ratio.max()))
+
+
+def pack_region(
+    region: PithRegion,
+    radius: np.ndarray,
+    rng: np.random.Generator,
+    tolerance: float,
+    start_fraction: float = 0.35,
+    max_iterations: int = 40000,
+    stall_window: int = 6000,
+    growth_gate: float = 0.05,
+    growth: float = 2e-3,
+    progress=None,
+):
+    """Overlap-free (within ``tolerance`` x smaller radius) centres for ``radius``.
+
+    Returns ``(positions (N, 3), stats dict)``; raises :class:`PackingFailed`.
+    """
+    r = np.asarray(radius, dtype=np.float64)
+    n = len(r)
+    t0 = time.perf_counter()
+    if n == 0:
+        return np.zeros((0, 3)), {"iterations": 0, "pack_time_s": 0.0}
+    phi_target = float(_sphere_volume(r).sum() / region.volume_m3)
+    s = min(1.0, (start_fraction / phi_target) ** (1.0 / 3.0)) if phi_target > 0 else 1.0
+    x = region.sample(rng, r)
+    v = np.zeros_like(x)
+
+    r_min, r_max = float(r.min()), float(r.max())
+    skin = 0.4 * r_min
+    # the pair list holds every overlapping pair, so the ratio seen here is
+    # exact; the margin only absorbs rounding before the final check
+    goal = 0.95 * tolerance
+    last_growth = 0
+    rebuilds = 0
+
+    # FIRE parameters (Bitzek et al. 2006); the unit "mass" and unit
+    # stiffness per contact make the stable step about 2 / sqrt(2 z) ~ 0.4
+    dt_max, dt = 0.35, 0.1
+    n_min, f_inc, f_dec, alpha0, f_alpha = 5, 1.1, 0.5, 0.1, 0.99
+    alpha, since_negative = alpha0, 0
+
+    pairs = None
+    x_ref = None
+    s_ref = s
+    best_ratio, best_at = math.inf, 0
+    ratio = math.inf
+    it = 0
+    for it in range(1, max_iterations + 1):
+        rs = s * r
+        if pairs is None or (
+            2.0 * float(np.sqrt(np.max(np.einsum("ij,ij->i", x - x_ref, x - x_ref))))
+            + 2.0 * r_max * (s - s_ref)
+            > skin
+        ):
+            pairs = _PairList(pairs_within(x, rs, 1.0, skin, sort=False), r, n)
+            x_ref = x.copy()
+            s_ref = s
+            rebuilds += 1
+        f, ratio = pairs.forces(x, s)
+
+        if s >= 1.0:
+            if ratio <= goal:
+                break
+            if ratio < 0.98 * best_ratio:
+                best_ratio, best_at = ratio, it
+            elif it - best_at > stall_window:
+                raise PackingFailed(
+                    f"overlaps stopped shrinking at {ratio:.3g} of the smaller radius",
+                    ratio,
+                    it,
+                )
+        elif ratio < growth_gate:
+            s = min(1.0, s * (1.0 + growth))
+            last_growth = it
+            if s >= 1.0:
+                best_ratio, best_at = math.inf, it
+        elif it - last_growth > stall_window // 4:
+            # overlaps stuck above the growth gate mean a jam, not slow
+            # relaxation, which the wider window at full size allows for
+            raise PackingFailed(
+                f"the spheres jammed near a solid fraction of {phi_target * s**3:.3f}, overlaps "
+                f"still {ratio:.2g} of the smaller radius, while growing to {phi_target:.3f}",
+                ratio,
+                it,
+            )
+
+        power = float(np.einsum("ij,ij->", f, v))
+        if power > 0.0:
+            vn = math.sqrt(float(np.einsum("ij,ij->", v, v)))
+            fn = math.sqrt(float(np.einsum("ij,ij->", f, f)))
+            if fn > 0.0:
+                v = (1.0 - alpha) * v + (alpha * vn / fn) * f
+            since_negative += 1
+            if since_negative > n_min:
+                dt = min(dt * f_inc, dt_max)
+                alpha *= f_alpha
+        else:
+            v[:] = 0.0
+            dt *= f_dec
+            alpha = alpha0
+            since_negative = 0
+        v += f * dt
+        x += v * dt
+        moved = region.project(x, s * r)
+        v[moved] = 0.0
+        if progress is not None and it % 500 == 0:
+            progress(it, s, ratio)
+    else:
+        raise PackingFailed(
+            f"no overlap-free packing after {max_iterations} iterations "
+            f"(largest overlap {ratio:.3g} of the smaller radius)",
+            ratio,
+            it,
+        )
+
+    region.project(x, r)
+    final_m, final_ratio = max_overlap_ratio(x, r)
+    if final_ratio > tolerance:
+        raise PackingFailed(
+            f"final check found an overlap of {final_ratio:.3g} of the smaller radius", final_ratio, it
+        )
+    return x, {
+        "iterations": it,
+        "neighbour_rebuilds": rebuilds,
+        "pack_time_s": time.perf_counter() - t0,
+        "max_overlap_m": final_m,
+        "max_overlap_ratio": final_ratio,
+    }

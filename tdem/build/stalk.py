@@ -1,0 +1,356 @@
+"""The paper's stalk: ordered cortex rings around a bimodal random pith.
+
+Section 2.4 of the paper builds the oilseed rape shoot stalk from two parts.
+
+Cortex (ordered filling). Rings of n equal spheres of radius r3 with their
+centres on the circle of radius r2 = r1 - r3 (r1 the stalk radius), at the
+paper's equation (3)::
+
+    x_i = r2 sin(i theta),  y_i = r2 cos(i theta),  i = 1..n,  theta = 2 pi / n
+
+The rings repeat along the axis every ``ring_spacing`` (1.8 mm in the
+paper), the first ring ``ring_spacing / 2`` from the end, so there are
+``round(length / ring_spacing)`` rings (11 x 24 = 264 cortex spheres for the
+paper's 19.8 mm, as it reports). r3 is ``cortex_radius`` when the scene
+gives it, else half the cortex thickness.
+
+Neighbours in a ring are 2 r2 sin(pi / n) apart, so they overlap unless::
+
+    r3 <= r1 s / (1 + s),   s = sin(pi / n)
+
+(equality: just touching). The paper's 1.8 mm cortex on a 15 mm stalk gives
+r3 = 0.9 mm on r2 = 6.6 mm: 24 neighbours overlap by about 0.077 mm. The
+builder keeps the scene's r3 and reports that overlap
+(``cortex_neighbour_overlap_m``, ``max_initial_overlap_m``); a scene that wants
+touching cortex spheres sets ``cortex_radius = 0.866 mm`` (r1 = 7.5 mm,
+n = 24), which the info dict also gives as ``touching_cortex_radius_m``.
+
+Elliptical section (``axes = (2a, 2b)``, a along local x; ``diameter`` is
+then not used, and the stalk volume is pi a b L). The cortex centres
+lie on the curve parallel to the stalk ellipse at depth r3 (each centre is
+r3 from the surface along the surface normal; this curve is not itself an
+ellipse), spaced at equal *arc length* along that curve, the i-th at arc
+length i P / n clockwise from the top (0, b - r3), P the curve's length.
+For a circle this is equation (3).
+
+Pith (bimodal random filling). The space inside the cortex: points farther
+than 2 r3 from the stalk surface (for a circle, the cylinder of radius
+r2 - r3), over the full length. It is filled with two truncated-normal
+radius modes to ``target_solid_fraction`` of its volume with overlaps under
+``overlap_tolerance`` (see :mod:`tdem.build.pith`). Because the region ends
+where the cortex spheres end, no pith sphere touches the cortex.
+
+Coordinates. The stalk is built with its axis along local z in [0, length]
+and its section centred on the axis, then mapped to global coordinates by a
+cyclic permutation (keeping handedness): ``axis = "x"`` sends local
+(x, y, z) to global (y, z, x), i.e. the axis along global x and the section's
+first axis (2a) along global y; ``"y"`` sends local x, y, z to global z, x, y;
+``"z"`` is the identity. The stalk's geometric centre goes to ``center``.
+
+Packings are cached on disk (:mod:`tdem.build.cache`) in local coordinates,
+so moving or turning a stalk reuses its packing.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Optional, Union
+
+import numpy as np
+
+from tdem.build.bonds import find_bond_pairs
+from tdem.build.cache import cache_key, cached
+from tdem.build.pith import (
+    PackingFailed,
+    PithRegion,
+    draw_bimodal_radii,
+    ellipse_perimeter,
+    pack_region,
+)
+from tdem.errors import SceneError
+from tdem.scene.schema import StalkBody
+
+REGION_CORTEX = 1
+REGION_PITH = 2
+MODE_CORTEX, MODE_SMALL, MODE_LARGE = 0, 1, 2
+
+
+@dataclass
+class StalkPacking:
+    """Spheres of one stalk, global coordinates, SI units."""
+
+    position: np.ndarray     # (N, 3) m
+    radius: np.ndarray       # (N,) m
+    region: np.ndarray       # (N,) int8: 1 cortex, 2 pith
+    mode: np.ndarray         # (N,) int8: 0 cortex, 1 small pith, 2 large pith
+    info: dict = field(default_factory=dict)
+
+
+def touching_cortex_radius(stalk_radius_m: float, spheres_per_ring: int) -> float:
+    """r3 for which neighbours in a ring just touch: r1 s / (1 + s), s = sin(pi / n)."""
+    s = math.sin(math.pi / spheres_per_ring)
+    return stalk_radius_m * s / (1.0 + s)
+
+
+def _where(key: str) -> str:
+    return f"stalk body, key '{key}'"
+
+
+def _section_semi_axes(body: StalkBody):
+    if body.axes_m is not None:
+        return 0.5 * float(body.axes_m[0]), 0.5 * float(body.axes_m[1])
+    return 0.5 * float(body.diameter_m), 0.5 * float(body.diameter_m)
+
+
+def _cortex_radius(body: StalkBody) -> float:
+    if body.cortex_radius_m is not None:
+        return float(body.cortex_radius_m)
+    return 0.5 * float(body.cortex_thickness_m)
+
+
+def cortex_ring_local(a: float, b: float, r3: float, n: int) -> np.ndarray:
+    """(n, 2) centres of one cortex ring in the section plane."""
+    if a == b:
+        r2 = a - r3
+        theta = 2.0 * math.pi / n
+        i = np.arange(1, n + 1, dtype=np.float64)
+        return np.stack([r2 * np.sin(i * theta), r2 * np.cos(i * theta)], axis=1)
+    # parallel curve at depth r3, sampled densely and cut at equal arc length;
+    # t runs clockwise from the top (t = pi/2) like equation (3)
+    m = 20000 * max(1, n // 24)
+    t = math.pi / 2.0 - np.linspace(0.0, 2.0 * math.pi, m + 1)
+    c = _parallel_point(a, b, r3, t)
+    seg = np.hypot(np.diff(c[:, 0]), np.diff(c[:, 1]))
+    arc = np.concatenate([[0.0], np.cumsum(seg)])
+    goal = arc[-1] * np.arange(1, n + 1) / n
+    goal[-1] = arc[-1]
+    tk = np.interp(goal, arc, t)
+    return _parallel_point(a, b, r3, tk)
+
+
+def _parallel_point(a: float, b: float, depth: float, t) -> np.ndarray:
+    t = np.asarray(t, dtype=np.float64)
+    px, py = a * np.cos(t), b * np.sin(t)
+    nx, ny = b * np.cos(t), a * np.sin(t)
+    nn = np.hypot(nx, ny)
+    return np.stack([px - depth * nx / nn, py - depth * ny / nn], axis=1)
+
+
+def _validate(body: StalkBody) -> None:
+    a, b = _section_semi_axes(body)
+    r3 = _cortex_radius(body)
+    n = int(body.cortex_spheres_per_ring)
+    if n < 3:
+        raise SceneError(f"{_where('cortex_spheres_per_ring')}: {n} is too few; use at least 3")
+    if not r3 > 0.0:
+        raise SceneError(f"{_where('cortex_radius')}: the cortex sphere radius must be positive")
+    if body.ring_spacing_m <= 0.0:
+        raise SceneError(f"{_where('ring_spacing')}: must be positive")
+    if round(body.length_m / body.ring_spacing_m) < 1:
+        raise SceneError(
+            f"{_where('length')}: {body.length_m * 1e3:.4g} mm holds no cortex ring at "
+            f"ring_spacing = {body.ring_spacing_m * 1e3:.4g} mm; lengthen the stalk or shorten the spacing"
+        )
+    modes = (body.small, body.large)
+    if body.fraction_by not in ("number", "volume"):
+        raise SceneError(f"{_where('fraction_by')}: {body.fraction_by!r}; use 'number' or 'volume'")
+    for name, m in (("small", body.small), ("large", body.large)):
+        if not m.mean_radius_m > 0.0 or m.sd_radius_m < 0.0 or m.fraction < 0.0:
+            raise SceneError(f"{_where(name)}: mean radius must be positive, sd and fraction not negative")
+        if m.mean_radius_m - 3.0 * m.sd_radius_m <= 0.0:
+            raise SceneError(
+                f"{_where(name + '.sd_radius')}: mean - 3 sd must stay positive "
+                f"(mean {m.mean_radius_m * 1e3:.4g} mm, sd {m.sd_radius_m * 1e3:.4g} mm)"
+            )
+    if sum(m.fraction for m in modes) <= 0.0:
+        raise SceneError(f"{_where('small.fraction')}: the two pith fractions sum to zero")
+    r_big = max(m.mean_radius_m + 3.0 * m.sd_radius_m for m in modes if m.fraction > 0.0)
+    pith_half_width = min(a, b) - 2.0 * r3
+    if pith_half_width < 2.0 * r_big or body.length_m < 4.0 * r_big:
+        raise SceneError(
+            f"{_where('cortex_thickness')}: the pith (half width {pith_half_width * 1e3:.4g} mm, "
+            f"length {body.length_m * 1e3:.4g} mm) is too small for pith spheres up to "
+            f"{r_big * 1e3:.4g} mm; thin the cortex or use smaller pith spheres"
+        )
+    if a != b:
+        rc = min(a, b) ** 2 / max(a, b)
+        if 2.0 * r3 + r_big >= rc:
+            raise SceneError(
+                f"{_where('axes')}: the ellipse is too flat for the cortex (its sharpest curvature radius "
+                f"is {rc * 1e3:.4g} mm, below the cortex plus a pith sphere); use rounder axes"
+            )
+    if not 0.0 < body.target_solid_fraction < 1.0:
+        raise SceneError(f"{_where('target_solid_fraction')}: must lie in (0, 1)")
+    if not body.overlap_tolerance > 0.0:
+        raise SceneError(f"{_where('overlap_tolerance')}: must be positive")
+
+
+def _key_inputs(body: StalkBody, seed: int) -> dict:
+    a, b = _section_semi_axes(body)
+    return {
+        "builder": "stalk",
+        "seed": int(seed),
+        "semi_axes_m": [a, b],
+        "length_m": float(body.length_m),
+        "cortex_radius_m": _cortex_radius(body),
+        "cortex_spheres_per_ring": int(body.cortex_spheres_per_ring),
+        "ring_spacing_m": float(body.ring_spacing_m),
+        "small": [body.small.mean_radius_m, body.small.sd_radius_m, body.small.fraction],
+        "large": [body.large.mean_radius_m, body.large.sd_radius_m, body.large.fraction],
+        "fraction_by": body.fraction_by,
+        "target_solid_fraction": float(body.target_solid_fraction),
+        "overlap_tolerance": float(body.overlap_tolerance),
+    }
+
+
+def _build_local(body: StalkBody, seed: int, progress=None):
+    """Build in local coordinates; returns (arrays, info) for the cache."""
+    t0 = time.perf_counter()
+    a, b = _section_semi_axes(body)
+    r3 = _cortex_radius(body)
+    n = int(body.cortex_spheres_per_ring)
+    length = float(body.length_m)
+    spacing = float(body.ring_spacing_m)
+    n_rings = int(round(length / spacing))
+
+    ring = cortex_ring_local(a, b, r3, n)
+    z_rings = spacing * (np.arange(n_rings) + 0.5)
+    cortex = np.empty((n_rings * n, 3))
+    cortex[:, :2] = np.tile(ring, (n_rings, 1))
+    cortex[:, 2] = np.repeat(z_rings, n)
+
+    rng = np.random.default_rng(int(seed))
+    region = PithRegion(a, b, 2.0 * r3, length)
+    modes = [
+        (body.small.mean_radius_m, body.small.sd_radius_m, body.small.fraction),
+        (body.large.mean_radius_m, body.large.sd_radius_m, body.large.fraction),
+    ]
+    target_volume = body.target_solid_fraction * region.volume_m3
+    pith_r, pith_mode = draw_bimodal_radii(rng, modes, body.fraction_by, target_volume)
+    try:
+        pith_x, stats = pack_region(region, pith_r, rng, float(body.overlap_tolerance), progress=progress)
+    except PackingFailed as err:
+        raise SceneError(
+            f"{_where('target_solid_fraction')}: cannot pack {len(pith_r)} pith spheres to a solid "
+            f"fraction of {body.target_solid_fraction:g} with overlaps under overlap_tolerance = "
+            f"{body.overlap_tolerance:g} of the smaller radius ({err}); lower target_solid_fraction "
+            f"(random packings of two sizes jam near 0.6, less in a narrow pith) or raise overlap_tolerance"
+        ) from None
+
+    position = np.concatenate([cortex, pith_x])
+    radius = np.concatenate([np.full(len(cortex), r3), pith_r])
+    region_id = np.concatenate(
+        [np.full(len(cortex), REGION_CORTEX, np.int8), np.full(len(pith_r), REGION_PITH, np.int8)]
+    )
+    mode = np.concatenate([np.full(len(cortex), MODE_CORTEX, np.int8), pith_mode.astype(np.int8)])
+
+    info = _geometry_info(body, position, radius, region_id, mode, region, a, b, r3, n_rings)
+    info["pack_iterations"] = int(stats.get("iterations", 0))
+    info["pack_neighbour_rebuilds"] = int(stats.get("neighbour_rebuilds", 0))
+    info["packing_time_s"] = time.perf_counter() - t0
+    arrays = {"position": position, "radius": radius, "region": region_id, "mode": mode}
+    return arrays, info
+
+
+def _geometry_info(body, position, radius, region_id, mode, region, a, b, r3, n_rings) -> dict:
+    volume = (4.0 / 3.0) * math.pi * radius**3
+    pith = region_id == REGION_PITH
+    cortex = region_id == REGION_CORTEX
+    n_ring = int(body.cortex_spheres_per_ring)
+    # every touching or overlapping pair, each size class searched with its own cutoff
+    pairs = find_bond_pairs(position, radius, 1.0)
+    i, j = pairs[:, 0], pairs[:, 1]
+    overlap = radius[i] + radius[j] - np.linalg.norm(position[i] - position[j], axis=1)
+    ratio = overlap / np.minimum(radius[i], radius[j])
+    touches_pith = pith[i] | pith[j]
+    both_cortex = cortex[i] & cortex[j]
+
+    def _max(v):
+        return float(max(0.0, v.max())) if v.size else 0.0
+
+    ring = cortex_ring_local(a, b, r3, n_ring)
+    gaps = np.hypot(*(ring - np.roll(ring, 1, axis=0)).T)
+    info = {
+        "n_cortex": int(cortex.sum()),
+        "n_pith_small": int(np.count_nonzero(mode == MODE_SMALL)),
+        "n_pith_large": int(np.count_nonzero(mode == MODE_LARGE)),
+        "n_particles": int(len(radius)),
+        "n_cortex_rings": int(n_rings),
+        "cortex_radius_m": float(r3),
+        "cortex_ring_radius_m": float(a - r3) if a == b else None,
+        "touching_cortex_radius_m": touching_cortex_radius(a, n_ring) if a == b else None,
+        "cortex_neighbour_overlap_m": float(max(0.0, 2.0 * r3 - gaps.min())),
+        "pith_radius_m": float(a - 2.0 * r3) if a == b else None,
+        "pith_semi_axes_m": [float(a - 2.0 * r3), float(b - 2.0 * r3)],
+        "pith_volume_m3": float(region.volume_m3),
+        "pith_solid_fraction": float(volume[pith].sum() / region.volume_m3),
+        "stalk_volume_m3": float(math.pi * a * b * body.length_m),
+        "stalk_solid_fraction": float(volume.sum() / (math.pi * a * b * body.length_m)),
+        "pith_number_fraction_small": float(np.mean(mode[pith] == MODE_SMALL)) if pith.any() else 0.0,
+        "pith_volume_fraction_small": (
+            float(volume[pith & (mode == MODE_SMALL)].sum() / volume[pith].sum()) if pith.any() else 0.0
+        ),
+        "max_initial_overlap_m": _max(overlap),
+        "max_initial_overlap_ratio": _max(ratio),
+        "max_pith_overlap_m": _max(overlap[touches_pith]),
+        "max_pith_overlap_ratio": _max(ratio[touches_pith]),
+        "max_cortex_overlap_m": _max(overlap[both_cortex]),
+        "section_perimeter_m": ellipse_perimeter(a, b),
+    }
+    return info
+
+
+def _to_global(local: np.ndarray, body: StalkBody) -> np.ndarray:
+    centred = local - np.array([0.0, 0.0, 0.5 * body.length_m])
+    if body.axis == "z":
+        g = centred
+    elif body.axis == "x":
+        g = centred[:, [2, 0, 1]]
+    elif body.axis == "y":
+        g = centred[:, [1, 2, 0]]
+    else:
+        raise SceneError(f"{_where('axis')}: {body.axis!r}; use 'x', 'y' or 'z'")
+    return np.ascontiguousarray(g + np.asarray(body.center_m, dtype=np.float64))
+
+
+def build_stalk(
+    body: StalkBody,
+    seed: int,
+    cache_dir: Optional[Union[str, Path]] = None,
+    *,
+    progress=None,
+) -> StalkPacking:
+    """Cortex rings plus packed pith for ``body``; deterministic for ``seed``.
+
+    ``cache_dir`` None uses $TDEM_CACHE_DIR or ~/.cache/tdem/packings;
+    ``body.cache = False`` builds without reading or writing the cache.
+    ``progress(iteration, radius_scale, overlap_ratio)`` is called now and
+    then while packing.
+    """
+    t0 = time.perf_counter()
+    _validate(body)
+    if body.axis not in ("x", "y", "z"):
+        raise SceneError(f"{_where('axis')}: {body.axis!r}; use 'x', 'y' or 'z'")
+    inputs = _key_inputs(body, seed)
+    if body.cache:
+        arrays, info, hit, key = cached(inputs, lambda: _build_local(body, seed, progress), cache_dir)
+    else:
+        arrays, info = _build_local(body, seed, progress)
+        hit, key = False, cache_key(inputs)
+    info = dict(info)
+    info["cache_hit"] = bool(hit)
+    info["cache_key"] = key
+    info["seed"] = int(seed)
+    info["axis"] = body.axis
+    info["center_m"] = [float(c) for c in body.center_m]
+    position = _to_global(np.asarray(arrays["position"], dtype=np.float64), body)
+    info["build_time_s"] = time.perf_counter() - t0
+    return StalkPacking(
+        position=position,
+        radius=np.asarray(arrays["radius"], dtype=np.float64),
+        region=np.asarray(arrays["region"], dtype=np.int8),
+        mode=np.asarray(arrays["mode"], dtype=np.int8),
+        info=info,
+    )
