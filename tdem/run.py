@@ -20,7 +20,6 @@ force (slow the platen, or lower the density scaling).
 """
 from __future__ import annotations
 
-import json
 import signal
 import sys
 import time

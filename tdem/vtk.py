@@ -23,8 +23,6 @@ Coordinates are in metres.
 """
 from __future__ import annotations
 
-import os
-import tempfile
 import xml.etree.ElementTree as ET
 from pathlib import Path
 from typing import Iterable, Mapping, Optional, Sequence, Tuple
@@ -41,19 +39,8 @@ PARTS = ("particles", "bonds", "walls")
 def _write_mesh_atomic(path: Path, mesh) -> None:
     import meshio
 
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".vtu", dir=path.parent)
-    os.close(fd)
-    try:
+    with tio.atomic_path(path, suffix=".vtu") as tmp:
         meshio.write(tmp, mesh, file_format="vtu")
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
 
 
 def _get(obj, name):

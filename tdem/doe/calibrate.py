@@ -133,6 +133,16 @@ def calibrate(inputs, target: float, out_dir, workers: int = 1, scheduler=None, 
     if not screen.significant:
         raise DataError(f"no factor is significant at alpha {alpha} in the screening ({out / 'screening'}); "
                         f"widen the factor ranges or raise alpha")
+    # A response surface needs two factors at least: when the screening finds
+    # only one significant, the next largest effect is carried along (and said so).
+    carried_note = ""
+    if len(screen.significant) < 2 and len(screen.effects) >= 2:
+        ranked = list(screen.effects.assign(abs_t=screen.effects["t"].abs())
+                      .sort_values("abs_t", ascending=False)["code"])
+        extra = [c for c in ranked if c not in screen.significant][: 2 - len(screen.significant)]
+        carried_note = (f" Only {', '.join(screen.significant)} is significant; {', '.join(extra)} (next largest "
+                        "|t|) is carried into the path and the response surface, which needs two factors.")
+        screen = replace(screen, significant=list(screen.significant) + extra)
     # 2. path
     tpl = st["path"]
     if tpl.design.get("from_screening"):
@@ -173,7 +183,7 @@ def calibrate(inputs, target: float, out_dir, workers: int = 1, scheduler=None, 
              f"`{st['ccd'].source}`. Output folder `{out}`.", "",
              "## 1. Screening", "",
              f"{sres.n_runs} runs ({sres.n_skipped} already done, {sres.n_failed} failed). Significant factors "
-             f"(p < {alpha}), largest |t| first: {', '.join(screen.significant)}.", "",
+             f"(p < {alpha}), largest |t| first: {', '.join(screen.significant)}.{carried_note}", "",
              f"| factor | effect ({u}) | t (-) | p (-) |", "|---|---|---|---|"]
     for r in screen.effects.itertuples():
         lines.append(f"| {r.code} | {r.effect:.4g} | {r.t:.3f} | {an.fmt_p(r.p)} |")

@@ -25,15 +25,6 @@ SQRT_5_6 = 0.9128709291752769
 
 
 @ti.func
-def damping_beta(restitution: float) -> float:
-    beta = 0.0
-    if restitution < 1.0:
-        le = ti.log(restitution)
-        beta = le / ti.sqrt(le * le + 3.141592653589793**2)
-    return beta
-
-
-@ti.func
 def rotate_into_plane(vec, n):
     """Project vec onto the plane normal to n, keeping its length."""
     length = vec.norm()

@@ -10,7 +10,7 @@ import taichi as ti
 
 from tdem.engine.bond import (MODE_INTACT, MODE_SEPARATION, MODE_SHEAR, MODE_TENSILE, bond_stresses,
                               bond_update)
-from tdem.engine.contact import damping_beta, hertz_mindlin, rolling_torque
+from tdem.engine.contact import hertz_mindlin, rolling_torque
 
 
 @ti.func

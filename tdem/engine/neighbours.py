@@ -25,6 +25,18 @@ def cell_hash(c, mask: ti.i32) -> ti.i32:
 
 
 @ti.func
+def sort_segment(arr: ti.template(), a: ti.i32, b: ti.i32):
+    """Insertion sort of arr[a:b] (segments are short: a bucket, a particle's pairs)."""
+    for k in range(a + 1, b):
+        key = arr[k]
+        m = k - 1
+        while m >= a and arr[m] > key:
+            arr[m + 1] = arr[m]
+            m -= 1
+        arr[m + 1] = key
+
+
+@ti.func
 def owns(s: ti.template(), i: ti.i32, j: ti.i32) -> ti.i32:
     return (s.r[i] > s.r[j]) or (s.r[i] == s.r[j] and i < j)
 
@@ -59,17 +71,9 @@ def bin_particles(s: ti.template()):
         h = cell_hash(s.cell_of[i], s.H - 1)
         slot = ti.atomic_add(s.cell_fill[h], 1)
         s.cell_items[s.cell_start[h] + slot] = i
-    # fixed order inside each bucket (insertion sort; buckets are short)
+    # fixed order inside each bucket
     for h in range(s.H * s.flag_rebuild[None]):
-        a = s.cell_start[h]
-        b = s.cell_start[h + 1]
-        for k in range(a + 1, b):
-            key = s.cell_items[k]
-            m = k - 1
-            while m >= a and s.cell_items[m] > key:
-                s.cell_items[m + 1] = s.cell_items[m]
-                m -= 1
-            s.cell_items[m + 1] = key
+        sort_segment(s.cell_items, s.cell_start[h], s.cell_start[h + 1])
 
 
 @ti.func
@@ -146,12 +150,4 @@ def fill_pairs(s: ti.template()):
                                 s.dn_pair[s.dn_off[j] + slot] = k
                                 k += 1
     for j in range(s.N * s.flag_rebuild[None]):
-        a = s.dn_off[j]
-        b = s.dn_off[j + 1]
-        for k in range(a + 1, b):
-            key = s.dn_pair[k]
-            m = k - 1
-            while m >= a and s.dn_pair[m] > key:
-                s.dn_pair[m + 1] = s.dn_pair[m]
-                m -= 1
-            s.dn_pair[m + 1] = key
+        sort_segment(s.dn_pair, s.dn_off[j], s.dn_off[j + 1])

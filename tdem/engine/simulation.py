@@ -205,12 +205,10 @@ class Simulation:
 
     def _upload_bonds(self, pairs: np.ndarray):
         s = self.s
-        b = self.scene.bond
         m = len(pairs)
         if m > s.B:
             raise SimulationAborted(f"{m} bonds formed but only {s.B} were reserved; report this as a bug")
         f = self._fdtype
-        r = self.assembly.radius
         pos = s.x.to_numpy().astype(float)
         i, j = pairs[:, 0].astype(np.int32), pairs[:, 1].astype(np.int32)
 
