@@ -25,8 +25,8 @@ def _prepare(tmp_path):
         text = src.read_text()
         text = re.sub(r'^scene = ".*"$', f'scene = "{(ROOT / "scenes" / "orss_mini.toml").as_posix()}"', text,
                       flags=re.M)
-        # stop just past the rupture (~2.1 mm) to keep the test short
-        text = text.replace("[study]\n", '[study]\nset = [\'walls.1.stop_displacement="2.8 mm"\']\n', 1)
+        # stop well past the rupture (~2.1 mm at the centre; later for larger disks) to keep the test short
+        text = text.replace("[study]\n", '[study]\nset = [\'walls.1.stop_displacement="4 mm"\']\n', 1)
         text = re.sub(r"^target = .*$", f"target = {TARGET_N}", text, flags=re.M)
         (studies / src.name).write_text(text)
     return studies
@@ -40,9 +40,12 @@ def test_calibrate_chain_on_mini_scene(tmp_path):
     res = calibrate([studies], TARGET_N, tmp_path / "cal", workers=2, progress=False, validate=2, alpha=0.1)
     assert "L" in res["screening"].significant
     best = res["solutions"][0]
-    assert best["predicted"] == pytest.approx(TARGET_N, rel=0.02)
+    assert best.predicted == pytest.approx(TARGET_N, rel=0.02)
+    # the solution lies inside the central composite's region (coded units)
+    assert abs(best.coded).max() <= 2.0 + 1e-9
     val = res["validation"]
-    assert abs(val["mean"] - TARGET_N) < 0.3 * TARGET_N
+    assert not val.failed
+    assert abs(val.mean - TARGET_N) < 0.3 * TARGET_N
     report = Path(res["report"])
     assert report.exists() and "N" in report.read_text()
     assert list((tmp_path / "cal").rglob("*.png"))
