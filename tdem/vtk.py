@@ -113,7 +113,8 @@ def write_vtu_snapshot(out_dir, index: int, time_s: float, state: Mapping, bonds
                 "shear_ratio": [shear_ratio],
                 "broken": [(~intact).astype(np.int32)],
             }
-            for key, dtype, fill in (("break_mode", np.int32, None), ("break_time_s", np.float64, np.nan)):
+            for key, dtype, fill in (("break_mode", np.int32, None), ("break_time_s", np.float64, np.nan),
+                                     ("separation_ratio", np.float64, np.nan)):
                 try:
                     cell_data[key] = [np.asarray(_get(bonds, key), dtype=dtype).reshape(m)]
                 except (KeyError, AttributeError):

@@ -221,3 +221,17 @@ def test_cantilever_tip_deflection_matches_euler_bernoulli():
             break
         prev = tip
     assert tip == pytest.approx(expected, rel=0.05)
+
+
+def test_separation_ratio_tracks_stretch_towards_separation():
+    cfg = bond(kn=1.0, sep=True)
+    dt, u = 1e-7, 1.0
+    sim = pair_sim(cfg, dt=dt)
+    sim.set_state(velocity=[[0, 0, 0], [u, 0, 0]])
+    d0 = 2 * R + GAP
+    margin = 1.1 * 2 * R - d0
+    sim.step(int(round(0.5 * margin / (u * dt))))
+    b = sim.bonds()
+    stretch = sim.positions_m()[1, 0] - sim.positions_m()[0, 0] - d0
+    assert b.separation_ratio[0] == pytest.approx(stretch / margin, rel=1e-9)
+    assert b.failure_ratio[0] == pytest.approx(0.5, abs=0.01)

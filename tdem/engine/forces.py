@@ -65,6 +65,7 @@ def compute_forces(s: ti.template(), dt_hist: float, dt_kick: float):
             sigma, tau = bond_stresses(fn, ft, mn, mt, rb)
             s.b_sig_ratio[b] = sigma / s.b_sigc[b]
             s.b_tau_ratio[b] = tau / s.b_tauc[b]
+            s.b_sep_ratio[b] = (dist - s.b_len0[b]) / (s.b_sep[b] - s.b_len0[b])
             mode = MODE_INTACT
             if sigma > s.b_sigc[b]:
                 mode = MODE_TENSILE

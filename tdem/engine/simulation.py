@@ -29,10 +29,22 @@ class BondTable:
     break_time_s: np.ndarray    # nan while intact
     break_mode: np.ndarray      # 0 intact, 1 tensile, 2 shear, 3 separation
     disk_radius_m: np.ndarray
+    # stretch since formation over the stretch at which the pair separates (0 at formation, 1 breaks)
+    separation_ratio: np.ndarray = None
+    separation_failure: bool = False
 
     @property
     def stress_ratio(self) -> np.ndarray:
+        """max(sigma/sigma_c, tau/tau_c)."""
         return np.maximum(self.normal_ratio, self.shear_ratio)
+
+    @property
+    def failure_ratio(self) -> np.ndarray:
+        """How close each bond is to failing by any active criterion (1 breaks)."""
+        ratio = np.maximum(self.stress_ratio, 0.0)
+        if self.separation_failure and self.separation_ratio is not None:
+            ratio = np.maximum(ratio, self.separation_ratio)
+        return ratio
 
     def __len__(self) -> int:
         return int(self.i.shape[0])
@@ -229,6 +241,7 @@ class Simulation:
         s.b_tauc.from_numpy(padded(params["critical_shear_stress_Pa"], f))
         s.b_damp.from_numpy(padded(params["damping_ratio"], f))
         s.b_sep.from_numpy(padded(params["separation_distance_m"], f))
+        s.b_len0.from_numpy(padded(np.linalg.norm(d, axis=1), f))
         s.b_n.from_numpy(padded(normal, f))
         s.b_state.from_numpy(np.zeros(s.B, np.int32))
         s.b_time.from_numpy(np.full(s.B, np.nan, f))
@@ -418,6 +431,8 @@ class Simulation:
             break_time_s=s.b_time.to_numpy()[:m].astype(float),
             break_mode=state.astype(np.int8),
             disk_radius_m=s.b_rb.to_numpy()[:m].astype(float),
+            separation_ratio=s.b_sep_ratio.to_numpy()[:m].astype(float),
+            separation_failure=bool(self.scene.bond is not None and self.scene.bond.break_on_separation),
         )
 
     def n_intact_bonds(self) -> int:

@@ -86,6 +86,8 @@ class State:
         self.b_sigc = ti.field(float, B)
         self.b_tauc = ti.field(float, B)
         self.b_sep = ti.field(float, B)                # separation distance that ends the bond
+        self.b_len0 = ti.field(float, B)               # centre distance at formation
+        self.b_sep_ratio = ti.field(float, B)          # (distance - len0) / (b_sep - len0)
         self.b_damp = ti.field(float, B)               # viscous damping ratio of the bond springs
         self.b_fn = ti.field(float, B)
         self.b_ft = ti.Vector.field(3, float, B)

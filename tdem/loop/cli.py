@@ -1,4 +1,10 @@
-"""Sub-commands of the model-vs-data loop: ``tdem measured``.
+"""Sub-commands of the model-vs-data loop: ``tdem measured`` and ``tdem loop``.
+
+``tdem loop --scene SCENE --measured FILES... --out DIR`` fits the scene's
+declared free parameters to measured curves, traces the residual to the
+effect catalogue and adds the winning effect (:mod:`tdem.loop.loop`,
+docs/loop.md); ``tdem loop --list-effects`` prints the catalogue.
+
 
 ``tdem measured FILES...`` reads test-machine exports (see
 :mod:`tdem.loop.measured`), reports peak force, rupture force and
@@ -18,6 +24,11 @@ from tdem.errors import DataError
 
 
 def register(subparsers) -> None:
+    _register_measured(subparsers)
+    _register_loop(subparsers)
+
+
+def _register_measured(subparsers) -> None:
     p = subparsers.add_parser(
         "measured",
         help="analyse measured force-displacement curves or three-point bending tests",
@@ -215,3 +226,164 @@ def _plot_curves(specimens, rows, path: Path) -> None:
         ax.legend(fontsize=7)
     write_png(fig, path)
     plt.close(fig)
+
+
+# --------------------------------------------------------------------------- tdem loop
+
+def _register_loop(subparsers) -> None:
+    p = subparsers.add_parser(
+        "loop",
+        help="fit a scene to measured curves, trace the residual to candidate effects, add the winner",
+        description=(
+            "Close the loop with measured data: fit the scene's free parameters (--free) to the "
+            "measured curves on the whole curve, find the residual, score every candidate effect "
+            "(--list-effects) fitted together with the base parameters by AIC, a likelihood-ratio "
+            "test and held-out specimens, and add the winner only if it is significant. Writes "
+            "loop_report.json, report.md, curves_before/after.png, residual.png, fitted_scene.toml "
+            "and, when an effect is added, improved_scene.toml. See docs/loop.md."),
+    )
+    p.add_argument("--scene", metavar="SCENE", help="base scene (TOML)")
+    p.add_argument("--measured", nargs="+", metavar="FILE", help="measured curve files (tdem measured formats)")
+    p.add_argument("--out", metavar="DIR", help="output folder")
+    p.add_argument("--list-effects", action="store_true", help="print the effect catalogue and exit")
+    p.add_argument("--config", metavar="FILE",
+                   help="TOML file with a [loop] table (free, effects, levels, seeds, holdout, set, ...)")
+    p.add_argument("--free", action="append", default=[], metavar="KEY=LO:HI",
+                   help="a base parameter to fit, e.g. bond.normal_stiffness_per_area=3e7:7e7 (repeatable)")
+    p.add_argument("--effects", metavar="A,B,...", help="candidates to try (default: all)")
+    p.add_argument("--levels", action="append", default=[], metavar="KEY=V1,V2",
+                   help="surrogate design levels of an in-specimen scene key (repeatable)")
+    p.add_argument("--seeds", metavar="S1,S2,...", help="packing seeds at the surrogate centre (default 1,2,3)")
+    p.add_argument("--holdout", type=int, metavar="N", help="hold out the last N specimens (default 1)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="set_",
+                   help="override applied to every simulation (like tdem run --set)")
+    p.add_argument("--frame", metavar="FILE", help="frame-stiffness run subtracted from every curve")
+    p.add_argument("--workers", type=int, default=2, help="parallel simulations (default 2)")
+    p.add_argument("--cache", metavar="DIR", help="simulation cache (default DIR/sim_cache)")
+    p.add_argument("--verify-runs", type=int, metavar="N",
+                   help="simulate the fitted models with N seeds to check the surrogate (default 1)")
+    p.add_argument("--alpha", type=float, help="significance level before Bonferroni (default 0.05)")
+    s = p.add_argument_group("summary statistics instead of curves (or a .toml/.json --measured file)")
+    s.add_argument("--rupture-force", metavar="'MEAN +- SD N'")
+    s.add_argument("--rupture-displacement", metavar="'MEAN +- SD mm'")
+    s.add_argument("--n", type=int, metavar="N", help="number of specimens behind the statistics")
+    p.set_defaults(func=run_loop_cli)
+
+
+_LOOP_KEYS = {"free", "effects", "levels", "seeds", "holdout", "set", "workers", "verify_runs", "alpha",
+              "n_bins", "n_grid"}
+
+
+def _read_loop_config(path) -> dict:
+    import tomllib
+
+    try:
+        doc = tomllib.loads(Path(path).read_text())
+    except OSError as err:
+        raise DataError(f"{path}: cannot read ({err.strerror or err})") from None
+    except tomllib.TOMLDecodeError as err:
+        raise DataError(f"{path}: not valid TOML ({err})") from None
+    table = doc.get("loop")
+    if not isinstance(table, dict):
+        raise DataError(f"{path}: no [loop] table (keys: {', '.join(sorted(_LOOP_KEYS))})")
+    bad = set(table) - _LOOP_KEYS
+    if bad:
+        raise DataError(f"{path}: unknown key(s) {', '.join(sorted(bad))} in [loop]; allowed: "
+                        f"{', '.join(sorted(_LOOP_KEYS))}")
+    return table
+
+
+def run_loop_cli(args) -> int:
+    from tdem.loop import catalogue as cat
+
+    if args.list_effects:
+        geo = cat.SceneGeometry(15.0, (0.0, 0.0, 7.5), 1, (0.0, 0.0, 15.02), 0.0)
+        if args.scene:
+            from tdem.scene import load_scene
+            geo = cat.scene_geometry(load_scene(args.scene))
+        print("tdem loop effect catalogue (chain-effect bounds scale with the measured rupture point; "
+              "shown for rupture at 1 mm and 1 N)\n")
+        print(cat.describe(cat.build_catalogue(geo, 1.0, 1.0)))
+        return 0
+    has_stats = args.rupture_force is not None or args.rupture_displacement is not None
+    missing = [o for o, v in (("--scene", args.scene), ("--measured", args.measured or has_stats),
+                              ("--out", args.out)) if not v]
+    if missing:
+        raise DataError(f"tdem loop needs {', '.join(missing)} (or --list-effects)")
+    from tdem.loop import loop as lp
+    from tdem.loop import measured as m
+    from tdem.loop import report as rp
+
+    conf = _read_loop_config(args.config) if args.config else {}
+    where = args.config or "the command line"
+    free = [lp.parse_free(t) for t in args.free]
+    if not free and "free" in conf:
+        if not isinstance(conf["free"], dict):
+            raise DataError(f"{where}: [loop] free must be a table {{key = [lo, hi]}}")
+        for k, v in conf["free"].items():
+            if not (isinstance(v, list) and len(v) in (2, 3)):
+                raise DataError(f"{where}: [loop] free.{k} must be [lo, hi] or [lo, mid, hi]")
+            free.append(lp.parse_free(f"{k}={':'.join(repr(float(x)) for x in v)}"))
+    if not free:
+        raise DataError("no free parameters: give --free KEY=LO:HI (e.g. "
+                        "bond.normal_stiffness_per_area=3e7:7e7) or free = {...} in a [loop] table")
+    effects = args.effects.split(",") if args.effects else conf.get("effects")
+    levels = {}
+    for k, v in (conf.get("levels") or {}).items():
+        levels[k] = tuple(float(x) for x in v)
+    for t in args.levels:
+        k, sep, vs = t.partition("=")
+        try:
+            levels[k.strip()] = tuple(float(x) for x in vs.split(","))
+        except ValueError:
+            raise DataError(f"--levels {t!r}: expected KEY=V1,V2 with numbers") from None
+        if not sep:
+            raise DataError(f"--levels {t!r}: expected KEY=V1,V2")
+    seeds = conf.get("seeds", [1, 2, 3])
+    if args.seeds:
+        try:
+            seeds = [int(x) for x in args.seeds.split(",")]
+        except ValueError:
+            raise DataError(f"--seeds {args.seeds!r}: expected integers, e.g. 1,2,3") from None
+    if len(seeds) < 2:
+        raise DataError("--seeds: give at least two packing seeds (their spread is the model's scatter)")
+    files = list(args.measured or [])
+    summary_files = [f for f in files if Path(f).suffix.lower() in (".toml", ".json")]
+    if summary_files and (len(summary_files) != len(files) or len(files) > 1 or has_stats):
+        raise DataError("give either measured curve files or one source of summary statistics "
+                        "(one .toml/.json file or --rupture-force ...), not both")
+    summary = None
+    if summary_files:
+        summary = m.read_summary(summary_files[0])
+        if args.n is not None:
+            summary = m.MeasuredSummary(summary.source, args.n, summary.quantities)
+    elif has_stats:
+        if files:
+            raise DataError("give either measured curve files or --rupture-force ..., not both")
+        summary = m.summary_from_options(args.rupture_force, args.rupture_displacement, None, None, args.n)
+    out = Path(args.out)
+    cfg = lp.LoopConfig(
+        scene_path=args.scene, free=free, candidates=effects, levels=levels, seeds=tuple(seeds),
+        holdout=args.holdout if args.holdout is not None else int(conf.get("holdout", 1)),
+        alpha=args.alpha if args.alpha is not None else float(conf.get("alpha", 0.05)),
+        workers=args.workers if args.workers else int(conf.get("workers", 2)),
+        cache_dir=args.cache or str(out / "sim_cache"),
+        base_overrides=tuple(list(conf.get("set", [])) + list(args.set_)),
+        verify_runs=args.verify_runs if args.verify_runs is not None else int(conf.get("verify_runs", 1)),
+        n_bins=int(conf.get("n_bins", 12)), n_grid=int(conf.get("n_grid", 60)))
+    if summary is not None:
+        rep = lp.run_summary_loop(cfg, summary)
+        rep = rp.write_summary_outputs(rep, cfg, out)
+        named = rep["effect"] or "none"
+        print(f"effect added: {named}; candidates that explain the statistics: "
+              f"{', '.join(rep['explaining_candidates']) or 'none'}")
+        print(f"wrote {', '.join(str(out / f) for f in rep['files'])}")
+        return 0
+    specimens = m.read_measured(files, frame=args.frame)
+    res = lp.run_loop(cfg, specimens)
+    rep = rp.write_outputs(res, cfg, out)
+    print(f"effect added: {rep['effect'] or 'none (no candidate improves significantly)'}")
+    for k, p in rep["parameters"].items():
+        print(f"  {k} = {p['value']:.4g} +- {p['sd'] or float('nan'):.2g} {p['unit']}")
+    print(f"wrote {', '.join(str(out / f) for f in rep['files'])}")
+    return 0

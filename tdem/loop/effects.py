@@ -133,7 +133,7 @@ class FrameCompliance(Effect):
     """
 
     name = "frame_compliance"
-    parameters = (Parameter("k_frame_N_per_mm", "N/mm", 1.0, 1e6, 1e4,
+    parameters = (Parameter("k_frame_N_per_mm", "N/mm", 1e-3, 1e6, 1e4,
                             "stiffness of machine frame, load cell and fixtures in series"),)
 
     def _apply(self, d, f, v, rng):

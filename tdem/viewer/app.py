@@ -26,7 +26,7 @@ import numpy as np
 from tdem import io as tio
 from tdem.viewer import colours
 from tdem.viewer.geometry import quat_z_to
-from tdem.viewer.replay import SnapshotSeries, bond_stress_ratio
+from tdem.viewer.replay import SnapshotSeries, ratio_of
 
 MM_PER_M = 1e3
 # Above this many spheres, instanced meshes get slow in the browser: points instead.
@@ -118,7 +118,7 @@ def frame_from_sim(sim, walls: WallGeometry, with_bonds: bool) -> Frame:
     if with_bonds:
         b = sim.bonds()
         frame.bond_intact = np.asarray(b.intact, dtype=bool)
-        frame.bond_ratio = bond_stress_ratio(b.normal_ratio, b.shear_ratio)
+        frame.bond_ratio = ratio_of(b)
         frame.bond_i, frame.bond_j = np.asarray(b.i), np.asarray(b.j)
     return frame
 

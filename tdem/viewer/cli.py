@@ -39,7 +39,7 @@ def register(subparsers) -> None:
     p.add_argument("--sphere-size", type=float, default=1.0, metavar="F",
                    help="draw spheres at F times their radius, 0.1 to 1 (default 1); smaller shows the bonds")
     p.add_argument("--bond-threshold", type=float, default=0.0, metavar="R",
-                   help="show only bonds with stress ratio max(sigma/sigma_c, tau/tau_c) of at least R (default 0)")
+                   help="show only bonds with failure ratio max(sigma/sigma_c, tau/tau_c, stretch/separation) of at least R (default 0)")
     p.add_argument("--status-file", type=Path, default=None, metavar="PATH",
                    help="write a JSON status (clients, steps, displacement, force, plot points, "
                         "paused) to PATH a few times a second, for scripts and tests")

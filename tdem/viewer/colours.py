@@ -91,7 +91,7 @@ def bond_legend_html() -> str:
     """A legend bar for the bond colour scale (HTML for viser's gui.add_html)."""
     return (
         '<div style="font-size:0.8em;padding:0 0.5em">'
-        "<div>bond stress ratio max(&sigma;/&sigma;<sub>c</sub>, &tau;/&tau;<sub>c</sub>)</div>"
+        "<div>bond failure ratio max(&sigma;/&sigma;<sub>c</sub>, &tau;/&tau;<sub>c</sub>, stretch/separation)</div>"
         f'<div style="height:12px;border-radius:3px;background:{_gradient_css(_BOND_STOPS, _BOND_RGB)}"></div>'
         '<div style="display:flex;justify-content:space-between">'
         "<span>0</span><span>0.5</span><span>1 (breaks)</span></div>"

@@ -31,11 +31,25 @@ SNAPSHOT_DIR = "snapshots"
 _SNAP_RE = re.compile(r"^snap_(\d{5,})\.npz$")
 
 
-def bond_stress_ratio(normal_ratio, shear_ratio) -> np.ndarray:
-    """max(sigma/sigma_c, |tau|/tau_c), never below 0 (compression does not break a bond)."""
+def bond_stress_ratio(normal_ratio, shear_ratio, separation_ratio=None) -> np.ndarray:
+    """max(sigma/sigma_c, |tau|/tau_c[, separation ratio]), never below 0.
+
+    Compression does not break a bond. With separation failure on (the ORSS
+    scenes) the bonds part long before any stress criterion matters, so the
+    stretch towards separation is part of the ratio: 1 means the bond breaks.
+    """
     normal = np.asarray(normal_ratio, dtype=float)
     shear = np.abs(np.asarray(shear_ratio, dtype=float))
-    return np.maximum(np.maximum(normal, shear), 0.0)
+    ratio = np.maximum(np.maximum(normal, shear), 0.0)
+    if separation_ratio is not None:
+        ratio = np.maximum(ratio, np.asarray(separation_ratio, dtype=float))
+    return ratio
+
+
+def ratio_of(bonds) -> np.ndarray:
+    """The failure ratio of a live BondTable (separation counted when it is a failure mode)."""
+    sep = bonds.separation_ratio if getattr(bonds, "separation_failure", False) else None
+    return bond_stress_ratio(bonds.normal_ratio, bonds.shear_ratio, sep)
 
 
 def snapshot_path(snap_dir, index: int) -> Path:
@@ -124,7 +138,7 @@ class SnapshotWriter:
             time_s=sim.time_s,
             state=sim.state(),
             bond_intact=bonds.intact,
-            bond_ratio=bond_stress_ratio(bonds.normal_ratio, bonds.shear_ratio),
+            bond_ratio=ratio_of(bonds),
             displacement_mm=displacement_mm,
             force_N=force_N,
             wall_points_m=wall_points,

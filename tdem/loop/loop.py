@@ -1,0 +1,736 @@
+"""The model-vs-data loop: fit, residual, trace, add, report (``tdem loop``).
+
+Steps (docs/loop.md has the full description):
+
+1. **Base fit.** The declared free parameters (scene keys with bounds) are
+   fitted to the measured curves on the whole curve, before and after
+   rupture, through a surrogate (:mod:`tdem.loop.surrogate`).
+2. **Residual.** Measured minus simulated force against displacement, per
+   specimen and on the mean curve, and its scalar parts (rupture force,
+   deformation at rupture, initial stiffness, post-peak drop) with their
+   uncertainty from specimen scatter and packing seeds.
+3. **Trace.** Every candidate of the catalogue (:mod:`tdem.loop.catalogue`)
+   is fitted together with the base parameters and scored.
+4. **Add.** The best candidate that improves significantly is added and
+   reported; if none does, nothing is added.
+
+Statistics. The curve is compared on ``n_bins`` displacement bins (bin means
+of force). For bin b the residual of the fitting set's mean curve is
+standardised by sigma_b^2 = s_b^2 (1 / n_fit + 1 / n_seeds), where s_b^2 is
+the pooled variance of the specimens about their mean and of the model's
+packing seeds about theirs (the scatter between nominally equal specimens,
+which both measure), smoothed over neighbouring bins and floored at 2 % of
+the largest mean force. chi^2 = sum of squared standardised residuals. A
+candidate with k extra parameters is scored by AIC = chi^2 + 2 (k_base + k);
+Among significant candidates the lowest AIC wins; candidates within 2 AIC units
+of it count as equally supported and the held-out chi^2 decides between them.
+A candidate's improvement is significant when the likelihood-ratio p-value
+P(chi^2_k > chi^2_base - chi^2_cand) is below alpha / (number of candidates)
+(Bonferroni), its AIC is lower than the base model's, and, when specimens
+are held out, the held-out chi^2 drops too.
+"""
+from __future__ import annotations
+
+import itertools
+import math
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Dict, List, Mapping, Optional, Sequence, Tuple
+
+import numpy as np
+from scipy import optimize, stats
+
+from tdem.errors import DataError
+from tdem.loop import catalogue as cat
+from tdem.loop.effects import apply_chain, estimate_noise_sd
+from tdem.loop.simcache import SimCache
+from tdem.loop.surrogate import CurveSurrogate, build_surrogate, curve_on_grid, design_overrides
+from tdem.measure.curve import find_rupture, initial_stiffness, nrmse, post_peak_drop
+
+
+# --------------------------------------------------------------------------- configuration
+
+AIC_TIE = 2.0   # AIC units within which candidates count as equally supported
+
+@dataclass
+class LoopConfig:
+    scene_path: str
+    free: List[cat.FreeParam]                       # base parameters (scene keys)
+    candidates: Optional[List[str]] = None          # None: every fitted candidate
+    levels: Dict[str, Tuple[float, ...]] = field(default_factory=dict)   # design levels per scene key
+    seeds: Tuple[int, ...] = (1, 2, 3)
+    holdout: int = 1                                # last N specimens are held out
+    n_grid: int = 60
+    n_bins: int = 12
+    alpha: float = 0.05
+    workers: int = 1
+    cache_dir: Optional[str] = None
+    base_overrides: Tuple[str, ...] = ()
+    verify_runs: int = 0                            # simulations of the fitted models (seeds[:N])
+
+
+def parse_free(text: str) -> cat.FreeParam:
+    """``KEY=LO:HI`` or ``KEY=LO:MID:HI`` (plain numbers, SI / scene units of the key)."""
+    key, sep, rng = text.partition("=")
+    parts = rng.split(":")
+    try:
+        vals = [float(p) for p in parts]
+    except ValueError:
+        vals = []
+    if not sep or not key.strip() or len(vals) not in (2, 3) or not vals[0] < vals[-1]:
+        raise DataError(f"--free {text!r}: expected KEY=LO:HI or KEY=LO:MID:HI with plain numbers, "
+                        f"LO < HI, e.g. bond.normal_stiffness_per_area=3e7:7e7")
+    return cat.FreeParam(key.strip(), "scene", vals[0], vals[-1], math.nan, tuple(vals), "base")
+
+
+def _scene_value(scene_doc: dict, key: str):
+    node = scene_doc
+    for seg in key.split("."):
+        if isinstance(node, list):
+            node = node[int(seg)]
+        elif isinstance(node, dict) and seg in node:
+            node = node[seg]
+        else:
+            return None
+    return node
+
+
+def resolve_free(scene_path, free: Sequence[cat.FreeParam], base_overrides=()) -> List[cat.FreeParam]:
+    """Give each base parameter its reference (the scene's value, or the bounds' middle) and levels."""
+    import tomllib
+    from tdem.scene.load import apply_overrides
+
+    doc = apply_overrides(tomllib.loads(Path(scene_path).read_text()), list(base_overrides), str(scene_path))
+    out = []
+    for p in free:
+        raw = _scene_value(doc, p.name)
+        ref = None
+        if isinstance(raw, (int, float)) and not isinstance(raw, bool):
+            ref = float(raw)
+        elif isinstance(raw, str):
+            try:
+                ref = float(raw.split()[0])
+            except ValueError:
+                ref = None
+        if raw is None:
+            raise DataError(f"--free {p.name}: {scene_path} has no key '{p.name}' to fit "
+                            f"(write it in the scene first)")
+        lo, hi = p.lower, p.upper
+        if ref is None or not lo <= ref <= hi:
+            ref = 0.5 * (lo + hi) if len(p.levels) != 3 else p.levels[1]
+        levels = tuple(v for v in (lo, hi) if v != ref)
+        unit = raw.split(None, 1)[1] if isinstance(raw, str) and len(raw.split()) > 1 else "scene unit"
+        out.append(cat.FreeParam(p.name, unit, lo, hi, ref, levels, "base parameter"))
+    return out
+
+
+def _override_value(p: cat.FreeParam, v: float) -> str:
+    return repr(float(v)) if p.unit in ("scene unit", "-", "scene") else f"{float(v)!r} {p.unit}"
+
+
+# --------------------------------------------------------------------------- data on a grid
+
+@dataclass
+class CurveSet:
+    names: List[str]
+    curves: List[Tuple[np.ndarray, np.ndarray]]     # raw (displacement mm, force N)
+    grid_mm: np.ndarray
+    on_grid: np.ndarray                              # (n, n_grid): cell means of the raw samples
+
+
+def cell_means(d, f, grid) -> np.ndarray:
+    """Mean force of the samples within half a grid step of each grid point (noise-robust)."""
+    d, f = np.asarray(d, float), np.asarray(f, float)
+    h = 0.5 * (grid[1] - grid[0])
+    out = curve_on_grid(d, f, grid)
+    idx = np.round((d - grid[0]) / (2 * h)).astype(int)
+    ok = (idx >= 0) & (idx < grid.size) & (np.abs(d - grid[np.clip(idx, 0, grid.size - 1)]) <= h)
+    sums = np.bincount(idx[ok], weights=f[ok], minlength=grid.size)
+    counts = np.bincount(idx[ok], minlength=grid.size)
+    has = counts > 0
+    out[has] = sums[has] / counts[has]
+    return out
+
+
+def recorded(d, f) -> Tuple[np.ndarray, np.ndarray]:
+    """What a displacement-driven machine records: the platen never moves back.
+
+    With compliance in series a snap-through makes s + F/k fall; the
+    crosshead holds its position and the force drops at that displacement,
+    so only samples at a new running maximum of displacement are kept.
+    """
+    d, f = np.asarray(d, float), np.asarray(f, float)
+    keep = d >= np.maximum.accumulate(d) - 1e-12
+    return d[keep], f[keep]
+
+
+def bin_means(values: np.ndarray, n_bins: int) -> np.ndarray:
+    """Means over ``n_bins`` consecutive equal blocks of the last axis."""
+    n = values.shape[-1]
+    edges = np.linspace(0, n, n_bins + 1).round().astype(int)
+    with warnings.catch_warnings():  # an all-NaN bin (curve shorter than the grid) stays NaN
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return np.stack([np.nanmean(values[..., a:b], axis=-1) for a, b in zip(edges[:-1], edges[1:])], axis=-1)
+
+
+# --------------------------------------------------------------------------- scalars
+
+SCALARS = ("rupture_force_N", "rupture_displacement_mm", "initial_stiffness_N_per_mm", "post_peak_drop_N")
+
+
+def scalars(d, f) -> Dict[str, Optional[float]]:
+    d, f = np.asarray(d, float), np.asarray(f, float)
+    ok = np.isfinite(f)
+    d, f = d[ok], f[ok]
+    if d.size < 3:
+        return {q: None for q in SCALARS} | {"rupture_found": False}
+    r = find_rupture(d, f)
+    k = initial_stiffness(d, f)
+    p = post_peak_drop(d, f, rupture=r) if r is not None else None
+    if r is None:  # no 15 % fall within the stroke: the peak stands in for the rupture point
+        top = int(np.argmax(f))
+        fr, dr = float(f[top]), float(d[top])
+    else:
+        fr, dr = r.force_N, r.displacement_mm
+    return {"rupture_force_N": fr, "rupture_displacement_mm": dr,
+            "initial_stiffness_N_per_mm": None if not np.isfinite(k) else float(k),
+            "post_peak_drop_N": 0.0 if p is None else p.drop_N, "rupture_found": r is not None}
+
+
+def _mean_sd(xs) -> Tuple[Optional[float], Optional[float]]:
+    xs = [x for x in xs if x is not None]
+    if not xs:
+        return None, None
+    return float(np.mean(xs)), (float(np.std(xs, ddof=1)) if len(xs) > 1 else None)
+
+
+# --------------------------------------------------------------------------- the model
+
+@dataclass
+class Model:
+    """Surrogate prediction with base parameters, specimen effects and a measuring chain."""
+
+    surrogate: CurveSurrogate
+    base: List[cat.FreeParam]
+    candidate: Optional[cat.Candidate] = None
+
+    @property
+    def params(self) -> List[cat.FreeParam]:
+        return list(self.base) + (list(self.candidate.params) if self.candidate else [])
+
+    def predict(self, values: Mapping[str, float]) -> np.ndarray:
+        grid = self.surrogate.grid_mm
+        spec = {p.name: values[p.name] for p in self.base}
+        c = self.candidate
+        if c is not None and c.kind == cat.KIND_SPECIMEN:
+            spec.update({p.name: values[p.name] for p in c.params})
+        f = self.surrogate.predict(spec)
+        if c is not None and c.kind == cat.KIND_CHAIN:
+            chain = c.chain({p.name: values[p.name] for p in c.params})
+            if chain:
+                d, f2 = recorded(*apply_chain(grid, f, chain))
+                f = curve_on_grid(d, f2, grid)
+        return f
+
+
+@dataclass
+class Fit:
+    values: Dict[str, float]
+    sd: Dict[str, float]
+    chi2: float
+    n_params: int
+    curve: np.ndarray                  # predicted force on the grid
+    holdout_chi2: Optional[float] = None
+
+
+class Objective:
+    def __init__(self, data: CurveSet, fit_idx, hold_idx, surrogate: CurveSurrogate, n_bins: int):
+        self.n_bins = n_bins
+        y = bin_means(data.on_grid, n_bins)
+        c = bin_means(surrogate.centre_runs, n_bins)
+        n_spec, n_seed = y.shape[0], c.shape[0]
+        ss = ((y - y.mean(0)) ** 2).sum(0) + ((c - c.mean(0)) ** 2).sum(0)
+        dof = max(1, n_spec - 1 + n_seed - 1)
+        s2 = ss / dof
+        s2 = np.convolve(np.pad(s2, 1, mode="edge"), np.ones(3) / 3, mode="valid")
+        floor = (0.02 * float(np.nanmax(y.mean(0)))) ** 2
+        self.s2 = np.maximum(s2, floor)
+        self.n_seed = n_seed
+        self.fit_idx, self.hold_idx = list(fit_idx), list(hold_idx)
+        self.y_fit = y[self.fit_idx].mean(0)
+        self.sig_fit = np.sqrt(self.s2 * (1.0 / len(self.fit_idx) + 1.0 / n_seed))
+        if self.hold_idx:
+            self.y_hold = y[self.hold_idx].mean(0)
+            self.sig_hold = np.sqrt(self.s2 * (1.0 / len(self.hold_idx) + 1.0 / n_seed))
+
+    def residual(self, curve, holdout=False) -> np.ndarray:
+        b = bin_means(curve[None, :], self.n_bins)[0]
+        if holdout:
+            r = (b - self.y_hold) / self.sig_hold
+        else:
+            r = (b - self.y_fit) / self.sig_fit
+        return np.where(np.isfinite(r), r, 10.0)
+
+
+def fit_model(model: Model, obj: Objective) -> Fit:
+    params = model.params
+    lo = np.array([p.lower for p in params])
+    hi = np.array([p.upper for p in params])
+    span = np.where(hi > lo, hi - lo, 1.0)
+
+    def values(u):
+        return {p.name: float(lo[i] + u[i] * span[i]) for i, p in enumerate(params)}
+
+    def res(u):
+        return obj.residual(model.predict(values(u)))
+
+    k = len(params)
+    starts = list(itertools.product(*([(0.15, 0.5, 0.85)] * k)))[:27] if k else [()]
+    # the "absent" value of a candidate is a natural start too
+    ref = tuple(float(np.clip((p.reference - lo[i]) / span[i], 0, 1)) for i, p in enumerate(params))
+    starts.append(ref)
+    best = None
+    for s in starts:
+        if k == 0:
+            break
+        r = optimize.least_squares(res, np.array(s, float), bounds=(0.0, 1.0), diff_step=1e-3,
+                                   x_scale=1.0, max_nfev=200)
+        if best is None or r.cost < best.cost:
+            best = r
+    u = best.x if k else np.zeros(0)
+    rvec = res(u)
+    chi2 = float(np.sum(rvec ** 2))
+    sd = {}
+    if k:
+        J = best.jac
+        dof = max(1, obj.n_bins - k)
+        try:
+            cov = np.linalg.pinv(J.T @ J) * max(1.0, chi2 / dof)
+            for i, p in enumerate(params):
+                at_bound = best.active_mask[i] != 0 or u[i] <= 1e-6 or u[i] >= 1 - 1e-6
+                # at a bound the local curvature says nothing about the uncertainty
+                sd[p.name] = None if at_bound else float(np.sqrt(max(cov[i, i], 0.0)) * span[i])
+        except np.linalg.LinAlgError:
+            sd = {p.name: None for p in params}
+    vals = values(u)
+    curve = model.predict(vals)
+    hold = float(np.sum(obj.residual(curve, holdout=True) ** 2)) if obj.hold_idx else None
+    return Fit(vals, sd, chi2, k, curve, hold)
+
+
+# --------------------------------------------------------------------------- errors and residuals
+
+def errors(curve_grid: np.ndarray, data: CurveSet, idx: Sequence[int],
+           measured_scalars: Sequence[dict]) -> Optional[dict]:
+    if not idx:
+        return None
+    ps = scalars(data.grid_mm, curve_grid)
+    out: Dict[str, Optional[float]] = {}
+    for key, unit in (("rupture_force", "N"), ("rupture_displacement", "mm")):
+        q = f"{key}_{unit}"
+        meas = [measured_scalars[i][q] for i in idx if measured_scalars[i][q] is not None]
+        if ps[q] is None or not meas:
+            out[f"{key}_error_{unit}"] = None
+            out[f"{key}_abs_rel_error"] = None
+            continue
+        out[f"{key}_error_{unit}"] = float(ps[q] - np.mean(meas))
+        out[f"{key}_abs_rel_error"] = float(np.mean([abs(ps[q] - m) / abs(m) for m in meas]))
+    out["curve_nrmse"] = float(np.mean([nrmse(curve_grid, data.on_grid[i]) for i in idx]))
+    out["n_specimens"] = len(idx)
+    return out
+
+
+def scalar_residuals(curve_grid, data: CurveSet, idx, measured_scalars, seed_scalars) -> dict:
+    """Measured - simulated scalar parts on the mean, with 1-sd uncertainty."""
+    ps = scalars(data.grid_mm, curve_grid)
+    out = {}
+    for q in SCALARS:
+        m, sd_m = _mean_sd([measured_scalars[i][q] for i in idx])
+        s, sd_s = _mean_sd([x[q] for x in seed_scalars])
+        if m is None or ps[q] is None:
+            out[q] = None
+            continue
+        n_m = len([1 for i in idx if measured_scalars[i][q] is not None])
+        n_s = len([1 for x in seed_scalars if x[q] is not None])
+        var = (sd_m or 0.0) ** 2 / max(n_m, 1) + (sd_s or 0.0) ** 2 / max(n_s, 1)
+        out[q] = {"measured": m, "measured_sd": sd_m, "simulated": ps[q], "seed_sd": sd_s,
+                  "residual": m - ps[q], "uncertainty": math.sqrt(var)}
+    return out
+
+
+# --------------------------------------------------------------------------- the loop
+
+@dataclass
+class LoopResult:
+    report: dict
+    data: CurveSet
+    grid_mm: np.ndarray
+    base_fit: Fit
+    final_fit: Optional[Fit]
+    winner: Optional[cat.Candidate]
+    fit_idx: List[int]
+    hold_idx: List[int]
+    verify: Dict[str, list] = field(default_factory=dict)
+
+
+def loading_stop_mm(scene_path, base_overrides):
+    from tdem.scene import load_scene
+
+    scene = load_scene(scene_path, list(base_overrides))
+    geo = cat.scene_geometry(scene)
+    w = scene.walls[geo.loading_wall]
+    if w.stop_displacement_m is None:
+        raise DataError(f"{scene_path}: the loading wall has no stop_displacement; the loop needs "
+                        f"curves of known length (set walls.{geo.loading_wall}.stop_displacement)")
+    return 1e3 * w.stop_displacement_m, geo
+
+
+def select_candidates(cfg: LoopConfig, geo, rupture_displacement_mm: float,
+                      rupture_force_N: float) -> List[cat.Candidate]:
+    """The candidates to score, with design levels from ``cfg.levels`` applied."""
+    full = cat.build_catalogue(geo, rupture_displacement_mm, rupture_force_N)
+    names_c = cfg.candidates if cfg.candidates is not None else [
+        c for c, v in full.items() if v.kind != cat.KIND_NOISE]
+    unknown = [c for c in names_c if c not in full]
+    if unknown:
+        raise DataError(f"unknown effect(s) {', '.join(unknown)}; tdem loop --list-effects lists them")
+    cands = []
+    for c in names_c:
+        cand = full[c]
+        if cand.kind == cat.KIND_NOISE:
+            continue
+        if cand.kind == cat.KIND_SPECIMEN:
+            ps = tuple(p.with_levels(cfg.levels[p.name]) if p.name in cfg.levels else p for p in cand.params)
+            cand = cat.Candidate(cand.name, cand.kind, cand.summary, cand.signature, ps,
+                                 cand.chain, cand.overrides)
+        cands.append(cand)
+    return cands
+
+
+def design(cfg: LoopConfig, cands: Sequence[cat.Candidate]):
+    """Base parameters, surrogate rows and the override set of every design run."""
+    base = resolve_free(cfg.scene_path, cfg.free, cfg.base_overrides)
+    rows = [(p.name, p.reference, p.levels, (lambda v, p=p: [f"{p.name}={_override_value(p, v)}"]))
+            for p in base]
+    for c in cands:
+        if c.kind == cat.KIND_SPECIMEN:
+            for p in c.params:
+                rows.append((p.name, p.reference, p.levels,
+                             (lambda v, c=c, p=p: c.scene_overrides({**{q.name: q.reference for q in c.params},
+                                                                    p.name: v}))))
+    return base, rows, design_overrides(cfg.base_overrides, cfg.seeds, rows)
+
+
+def design_runs(cfg: LoopConfig) -> List[List[str]]:
+    """Override sets the loop will simulate for ``cfg`` (to warm a cache in one parallel batch)."""
+    _, geo = loading_stop_mm(cfg.scene_path, cfg.base_overrides)
+    return design(cfg, select_candidates(cfg, geo, 1.0, 1.0))[2]
+
+
+def run_loop(cfg: LoopConfig, specimens, log=print) -> LoopResult:
+    """The whole loop on measured curves (``specimens``: objects with name, displacement_mm, force_N)."""
+    t0 = time.perf_counter()
+    if len(specimens) < 2:
+        raise DataError(f"the loop needs at least two measured specimens, got {len(specimens)}")
+    if cfg.holdout < 0 or len(specimens) - cfg.holdout < 2:
+        raise DataError(f"--holdout {cfg.holdout} leaves fewer than two of {len(specimens)} "
+                        f"specimens for fitting")
+    stop_mm, geo = loading_stop_mm(cfg.scene_path, cfg.base_overrides)
+    names = [s.name for s in specimens]
+    curves = [(np.asarray(s.displacement_mm, float), np.asarray(s.force_N, float)) for s in specimens]
+    meas_sc = [scalars(d, f) for d, f in curves]
+    if not any(s["rupture_found"] for s in meas_sc):
+        raise DataError("no measured specimen shows a rupture (a fall of 15 % after a peak); "
+                        "the loop needs curves that go past rupture")
+    d_end = min(min(float(d.max()) for d, _ in curves), 0.84 * stop_mm)
+    grid = np.linspace(d_end / cfg.n_grid, d_end, cfg.n_grid)
+    data = CurveSet(names, curves, grid, np.array([cell_means(d, f, grid) for d, f in curves]))
+    n = len(specimens)
+    fit_idx, hold_idx = list(range(n - cfg.holdout)), list(range(n - cfg.holdout, n))
+
+    f_r = float(np.mean([s["rupture_force_N"] for s in meas_sc if s["rupture_force_N"] is not None]))
+    d_r = float(np.mean([s["rupture_displacement_mm"] for s in meas_sc
+                         if s["rupture_displacement_mm"] is not None]))
+    cands = select_candidates(cfg, geo, d_r, f_r)
+    base, rows, sets = design(cfg, cands)
+    cache = SimCache(cfg.cache_dir or "tdem_loop_cache", workers=cfg.workers)
+    log(f"surrogate: {len(sets)} design runs ({len(cfg.seeds)} seeds at the centre)")
+    t_sim = time.perf_counter()
+    sims = cache.simulate(cfg.scene_path, sets)
+    sim_seconds = time.perf_counter() - t_sim
+    sur = build_surrogate(grid, [(s.displacement_mm, s.force_N) for s in sims], len(cfg.seeds), rows)
+    seed_sc = [scalars(grid, c) for c in sur.centre_runs]
+
+    obj = Objective(data, fit_idx, hold_idx, sur, cfg.n_bins)
+    base_model = Model(sur, base)
+    base_fit = fit_model(base_model, obj)
+    k_base = len(base)
+    aic_base = base_fit.chi2 + 2 * k_base
+    log(f"base fit: chi2 = {base_fit.chi2:.2f} on {cfg.n_bins} bins, "
+        + ", ".join(f"{k} = {v:.4g}" for k, v in base_fit.values.items()))
+
+    results = []
+    fits: Dict[str, Fit] = {}
+    m_tests = max(1, len(cands))
+    for c in cands:
+        fit = fit_model(Model(sur, base, c), obj)
+        fits[c.name] = fit
+        k = len(c.params)
+        gain = base_fit.chi2 - fit.chi2
+        p = float(stats.chi2.sf(max(gain, 0.0), k))
+        aic = fit.chi2 + 2 * (k_base + k)
+        hold_ok = fit.holdout_chi2 is None or fit.holdout_chi2 < base_fit.holdout_chi2
+        sig = p < cfg.alpha / m_tests and aic < aic_base and hold_ok
+        why = ("significant" if sig else
+               "p >= alpha / m" if p >= cfg.alpha / m_tests else
+               "AIC not lower" if aic >= aic_base else "held-out chi2 not lower")
+        results.append({
+            "name": c.name, "kind": c.kind, "n_params": k,
+            "parameters": {q.name: {"value": fit.values[q.name], "sd": fit.sd.get(q.name),
+                                    "unit": q.unit, "absent_at": q.reference,
+                                    "bounds": [q.lower, q.upper]} for q in c.params},
+            "base_parameters": {q.name: fit.values[q.name] for q in base},
+            "chi2": fit.chi2, "delta_chi2": gain, "aic": aic, "delta_aic": aic_base - aic,
+            "lr_p_value": p, "holdout_chi2": fit.holdout_chi2, "significant": bool(sig), "verdict": why})
+        log(f"  {c.name:<20} chi2 {fit.chi2:8.2f}  dAIC {aic_base - aic:+8.2f}  p {p:.2g}"
+            + ("" if fit.holdout_chi2 is None else f"  held-out chi2 {fit.holdout_chi2:.2f}")
+            + f"  {why}")
+    sig = [r for r in results if r["significant"]]
+    winner, tied = None, []
+    if sig:
+        best = min(sig, key=lambda r: r["aic"])
+        # Candidates within 2 AIC units have comparable support (Burnham & Anderson); among
+        # those the held-out specimens decide, and the report names the others.
+        tied = [r for r in sig if r["aic"] - best["aic"] < AIC_TIE]
+        if len(tied) > 1 and all(r["holdout_chi2"] is not None for r in tied):
+            best = min(tied, key=lambda r: r["holdout_chi2"])
+        winner = next(c for c in cands if c.name == best["name"])
+        tied = [r["name"] for r in tied if r["name"] != best["name"]]
+    final = fits[winner.name] if winner else None
+
+    before = {"fit": errors(base_fit.curve, data, fit_idx, meas_sc),
+              "holdout": errors(base_fit.curve, data, hold_idx, meas_sc)}
+    after = ({"fit": errors(final.curve, data, fit_idx, meas_sc),
+              "holdout": errors(final.curve, data, hold_idx, meas_sc)} if final else None)
+    noise = [estimate_noise_sd(f) for _, f in curves]
+    report = {
+        "scene": str(cfg.scene_path),
+        "base_overrides": list(cfg.base_overrides),
+        "specimens": {"fit": [names[i] for i in fit_idx], "holdout": [names[i] for i in hold_idx]},
+        "grid_mm": [float(grid[0]), float(grid[-1]), int(grid.size)],
+        "n_bins": cfg.n_bins,
+        "seeds": list(cfg.seeds),
+        "alpha": cfg.alpha,
+        "bonferroni_m": m_tests,
+        "base": {"parameters": {p.name: {"value": base_fit.values[p.name], "sd": base_fit.sd.get(p.name),
+                                         "unit": p.unit, "bounds": [p.lower, p.upper],
+                                         "scene_value": p.reference} for p in base},
+                 "chi2": base_fit.chi2, "aic": aic_base, "holdout_chi2": base_fit.holdout_chi2},
+        "residual": {
+            "scalars_fit": scalar_residuals(base_fit.curve, data, fit_idx, meas_sc, seed_sc),
+            "scalars_holdout": scalar_residuals(base_fit.curve, data, hold_idx, meas_sc, seed_sc)
+            if hold_idx else None,
+            "mean_curve_N": (data.on_grid[fit_idx].mean(0) - base_fit.curve).tolist(),
+            "per_specimen_rms_N": {names[i]: float(np.sqrt(np.nanmean((data.on_grid[i] - base_fit.curve) ** 2)))
+                                   for i in range(n)},
+        },
+        "measured_scalars": {names[i]: meas_sc[i] for i in range(n)},
+        "force_noise_sd_N": {names[i]: noise[i] for i in range(n)},
+        "effect": winner.name if winner else None,
+        "effect_signature": winner.signature if winner else None,
+        "comparable_candidates": tied,
+        "parameters": (next(r for r in results if r["name"] == winner.name)["parameters"] if winner else {}),
+        "refit_base_parameters": {p.name: final.values[p.name] for p in base} if final else None,
+        "error_before": before,
+        "error_after": after,
+        "candidates": results,
+        "timing": {"simulations": len(sets), "simulations_run": cache.runs_done,
+                   "simulation_wall_s": sim_seconds, "total_wall_s": None},
+    }
+    res = LoopResult(report, data, grid, base_fit, final, winner, fit_idx, hold_idx)
+    res.surrogate_sd = sur.seed_sd
+    res.surrogate = sur
+    if cfg.verify_runs > 0:
+        _verify(cfg, res, base, cache, log)
+    report["timing"]["total_wall_s"] = time.perf_counter() - t0
+    report["timing"]["simulations_run"] = cache.runs_done
+    return res
+
+
+def scene_overrides_for(base: Sequence[cat.FreeParam], values: Mapping[str, float],
+                        winner: Optional[cat.Candidate]) -> List[str]:
+    ov = [f"{p.name}={_override_value(p, values[p.name])}" for p in base]
+    if winner is not None and winner.kind == cat.KIND_SPECIMEN:
+        ov += winner.scene_overrides({p.name: values[p.name] for p in winner.params})
+    return ov
+
+
+def _verify(cfg: LoopConfig, res: LoopResult, base, cache: SimCache, log) -> None:
+    """Simulate the fitted base model and the improved model; errors from real curves."""
+    seeds = list(cfg.seeds[: cfg.verify_runs])
+    todo = [("base", res.base_fit, None)]
+    if res.final_fit is not None:
+        todo.append(("improved", res.final_fit, res.winner))
+    for label, fit, win in todo:
+        ov = list(cfg.base_overrides) + scene_overrides_for(base, fit.values, win)
+        sims = cache.simulate(cfg.scene_path, [ov + [f"simulation.seed={s}"] for s in seeds])
+        grids = []
+        for s in sims:
+            d, f = s.displacement_mm, s.force_N
+            if win is not None and win.kind == cat.KIND_CHAIN:
+                chain = win.chain({p.name: fit.values[p.name] for p in win.params})
+                if chain:
+                    d, f = recorded(*apply_chain(d, f, chain))
+            grids.append(curve_on_grid(d, f, res.grid_mm))
+        mean = np.nanmean(np.array(grids), axis=0)
+        res.verify[label] = grids
+        res.report.setdefault("verified", {})[label] = {
+            "seeds": seeds,
+            "fit": errors(mean, res.data, res.fit_idx,
+                          [res.report["measured_scalars"][n] for n in res.data.names]),
+            "holdout": errors(mean, res.data, res.hold_idx,
+                              [res.report["measured_scalars"][n] for n in res.data.names]),
+        }
+        log(f"verified {label} model with {len(seeds)} simulation(s)")
+
+
+# --------------------------------------------------------------------------- summary statistics
+
+SUMMARY_TARGETS = ("rupture_force_N", "rupture_displacement_mm", "initial_stiffness_N_per_mm")
+
+
+def _grid_search_fit(model: Model, resid, n_per_dim: int = 17) -> Tuple[Dict[str, float], float]:
+    """Global grid search then Nelder-Mead: the rupture point of a surrogate curve jumps
+    between samples, so gradient steps are unreliable on summary statistics."""
+    params = model.params
+    lo = np.array([p.lower for p in params])
+    hi = np.array([p.upper for p in params])
+
+    def vals(u):
+        u = np.clip(u, 0, 1)
+        return {p.name: float(lo[i] + u[i] * (hi[i] - lo[i])) for i, p in enumerate(params)}
+
+    def cost(u):
+        return float(np.sum(resid(model.predict(vals(u))) ** 2))
+
+    axes = [np.linspace(0, 1, n_per_dim)] * len(params)
+    best_u, best_c = None, math.inf
+    for u in itertools.product(*axes):
+        c = cost(np.array(u))
+        if c < best_c:
+            best_u, best_c = np.array(u), c
+    r = optimize.minimize(cost, best_u, method="Nelder-Mead",
+                          options={"xatol": 1e-3, "fatol": 1e-6, "maxiter": 400})
+    u = np.clip(r.x, 0, 1) if r.fun < best_c else best_u
+    return vals(u), min(best_c, float(r.fun))
+
+
+def run_summary_loop(cfg: LoopConfig, summary, log=print) -> dict:
+    """The loop on summary statistics only (mean +- sd of rupture force, deformation, ...).
+
+    With no curves the residual has only its scalar parts. Each target q is
+    standardised by sqrt(sd_q^2 / n + seed_sd_q^2 / n_seeds); the fits,
+    AIC and likelihood-ratio test are as for curves, without held-out
+    specimens. With two targets and two fitted parameters a fit is exact, so
+    several candidates may explain the data equally: the report lists every
+    significant one and names the best only when it stands clear by 2 AIC
+    units.
+    """
+    t0 = time.perf_counter()
+    stop_mm, geo = loading_stop_mm(cfg.scene_path, cfg.base_overrides)
+    targets = {}
+    for q in SUMMARY_TARGETS:
+        st = summary.quantities.get(q)
+        if st is not None:
+            if st.sd is None:
+                raise DataError(f"{summary.source}: {q} needs a standard deviation (MEAN +- SD)")
+            n = st.n or summary.n
+            if not n:
+                raise DataError(f"{summary.source}: the number of specimens is unknown; give --n N")
+            targets[q] = (st.mean, st.sd, int(n))
+    if "rupture_force_N" not in targets:
+        raise DataError(f"{summary.source}: the summary loop needs at least the rupture force")
+    grid = np.linspace(0.95 * stop_mm / cfg.n_grid, 0.95 * stop_mm, cfg.n_grid)
+    f_r = targets["rupture_force_N"][0]
+    d_r = targets.get("rupture_displacement_mm", (0.5 * stop_mm,))[0]
+    cands = select_candidates(cfg, geo, d_r, f_r)
+    base, rows, sets = design(cfg, cands)
+    cache = SimCache(cfg.cache_dir or "tdem_loop_cache", workers=cfg.workers)
+    log(f"surrogate: {len(sets)} design runs ({len(cfg.seeds)} seeds at the centre)")
+    t_sim = time.perf_counter()
+    sims = cache.simulate(cfg.scene_path, sets)
+    sim_seconds = time.perf_counter() - t_sim
+    sur = build_surrogate(grid, [(s.displacement_mm, s.force_N) for s in sims], len(cfg.seeds), rows)
+    seed_sc = [scalars(grid, c) for c in sur.centre_runs]
+    sig = {}
+    for q, (m, sd, n) in targets.items():
+        _, sd_s = _mean_sd([x[q] for x in seed_sc])
+        sig[q] = math.sqrt(sd ** 2 / n + (sd_s or 0.0) ** 2 / sur.n_seeds)
+
+    def resid(curve):
+        sc = scalars(grid, curve)
+        return np.array([(sc[q] - targets[q][0]) / sig[q] if sc[q] is not None else 10.0 for q in targets])
+
+    def describe_fit(model, values, chi2):
+        sc = scalars(grid, model.predict(values))
+        return {"predicted": {q: sc[q] for q in targets}, "chi2": chi2}
+
+    base_model = Model(sur, base)
+    bvals, bchi2 = _grid_search_fit(base_model, resid)
+    k_base = len(base)
+    aic_base = bchi2 + 2 * k_base
+    log(f"base fit: chi2 = {bchi2:.2f} on {len(targets)} targets, "
+        + ", ".join(f"{k} = {v:.4g}" for k, v in bvals.items()))
+    results = []
+    m_tests = max(1, len(cands))
+    for c in cands:
+        model = Model(sur, base, c)
+        vals, chi2 = _grid_search_fit(model, resid, n_per_dim=17 if len(model.params) <= 2 else 7)
+        k = len(c.params)
+        gain = bchi2 - chi2
+        p = float(stats.chi2.sf(max(gain, 0.0), k))
+        aic = chi2 + 2 * (k_base + k)
+        ok = p < cfg.alpha / m_tests and aic < aic_base
+        results.append({"name": c.name, "kind": c.kind, "n_params": k,
+                        "parameters": {q.name: {"value": vals[q.name], "sd": None, "unit": q.unit,
+                                                "absent_at": q.reference, "bounds": [q.lower, q.upper]}
+                                       for q in c.params},
+                        "base_parameters": {q.name: vals[q.name] for q in base},
+                        "chi2": chi2, "delta_chi2": gain, "aic": aic, "delta_aic": aic_base - aic,
+                        "lr_p_value": p, "holdout_chi2": None, "significant": bool(ok),
+                        "verdict": "significant" if ok else ("p >= alpha / m" if p >= cfg.alpha / m_tests
+                                                             else "AIC not lower"),
+                        **describe_fit(model, vals, chi2)})
+        log(f"  {c.name:<20} chi2 {chi2:8.2f}  dAIC {aic_base - aic:+8.2f}  p {p:.2g}  "
+            f"{results[-1]['verdict']}")
+    signif = sorted([r for r in results if r["significant"]], key=lambda r: r["aic"])
+    winner = None
+    if signif and (len(signif) == 1 or signif[1]["aic"] - signif[0]["aic"] >= AIC_TIE):
+        winner = signif[0]["name"]
+    base_pred = describe_fit(base_model, bvals, bchi2)["predicted"]
+    return {
+        "mode": "summary statistics",
+        "source": summary.source,
+        "scene": str(cfg.scene_path),
+        "base_overrides": list(cfg.base_overrides),
+        "targets": {q: {"mean": m, "sd": sd, "n": n, "sigma_of_mean_and_seeds": sig[q]}
+                    for q, (m, sd, n) in targets.items()},
+        "base": {"parameters": {p.name: {"value": bvals[p.name], "unit": p.unit, "bounds": [p.lower, p.upper],
+                                         "scene_value": p.reference} for p in base},
+                 "chi2": bchi2, "aic": aic_base, "predicted": base_pred},
+        "residual": {q: targets[q][0] - base_pred[q] if base_pred[q] is not None else None for q in targets},
+        "effect": winner,
+        "explaining_candidates": [r["name"] for r in signif],
+        "parameters": next((r["parameters"] for r in results if r["name"] == winner), {}),
+        "error_before": {q: (base_pred[q] - targets[q][0]) if base_pred[q] is not None else None
+                         for q in targets},
+        "error_after": ({q: (r["predicted"][q] - targets[q][0]) if r["predicted"][q] is not None else None
+                         for q in targets} if (r := next((r for r in results if r["name"] == winner), None))
+                        else None),
+        "candidates": results,
+        "seed_scalars": seed_sc,
+        "timing": {"simulations": len(sets), "simulations_run": cache.runs_done,
+                   "simulation_wall_s": sim_seconds, "total_wall_s": time.perf_counter() - t0},
+    }

@@ -1,0 +1,315 @@
+"""Outputs of ``tdem loop``: loop_report.json, report.md, PNG plots, the improved scene.
+
+The improved scene is the base scene with the fitted keys (base parameters
+and, when an effect inside the specimen won, its scene keys) written back as
+TOML text by :func:`dump_toml` (a small writer for the value types scene
+files use) and checked with :func:`tdem.scene.load_scene` before it is kept.
+Measuring-chain effects are not scene keys; their fitted values go into a
+comment block at the top of the file and into loop_report.json.
+"""
+from __future__ import annotations
+
+import json
+import math
+import tomllib
+from pathlib import Path
+from typing import List, Mapping, Optional, Sequence
+
+import numpy as np
+
+from tdem import io as tio
+from tdem.errors import DataError
+
+
+# --------------------------------------------------------------------------- TOML writer
+
+def _key(k: str) -> str:
+    return k if k.replace("_", "").replace("-", "").isalnum() else json.dumps(k)
+
+
+def _value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        if math.isnan(v) or math.isinf(v):
+            raise ValueError("TOML scene values must be finite")
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{ " + ", ".join(f"{_key(k)} = {_value(x)}" for k, x in v.items()) + " }"
+    raise TypeError(f"cannot write {type(v).__name__} as TOML")
+
+
+def _is_table_array(v) -> bool:
+    return isinstance(v, list) and bool(v) and all(isinstance(x, dict) for x in v)
+
+
+def dump_toml(doc: Mapping, prefix: str = "") -> str:
+    """TOML text for a document of tables, arrays of tables and plain values."""
+    lines: List[str] = []
+    for k, v in doc.items():
+        if not isinstance(v, dict) and not _is_table_array(v):
+            lines.append(f"{_key(k)} = {_value(v)}")
+    for k, v in doc.items():
+        name = f"{prefix}.{_key(k)}" if prefix else _key(k)
+        if isinstance(v, dict):
+            lines.append("")
+            lines.append(f"[{name}]")
+            body = dump_toml(v, name)
+            if body:
+                lines.append(body)
+        elif _is_table_array(v):
+            for item in v:
+                lines.append("")
+                lines.append(f"[[{name}]]")
+                body = dump_toml(item, name)
+                if body:
+                    lines.append(body)
+    return "\n".join(lines).strip("\n")
+
+
+def write_scene(scene_path, overrides: Sequence[str], out_path, header: Sequence[str] = ()) -> Path:
+    """Base scene + overrides as a TOML file; raises DataError when it does not load back."""
+    from tdem.scene import load_scene
+    from tdem.scene.load import apply_overrides
+
+    doc = apply_overrides(tomllib.loads(Path(scene_path).read_text()), list(overrides), str(scene_path))
+    text = "\n".join(f"# {h}" for h in header) + ("\n\n" if header else "") + dump_toml(doc) + "\n"
+    out_path = Path(out_path)
+    tio.write_text(out_path, text)
+    try:
+        load_scene(out_path)
+    except Exception as err:  # the written file must be an ordinary scene
+        raise DataError(f"{out_path}: the written scene does not load ({err}); report this as a bug")
+    return out_path
+
+
+# --------------------------------------------------------------------------- plots
+
+def _plt():
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def plot_curves(res, path, after: bool) -> Path:
+    plt = _plt()
+    grid = res.grid_mm
+    fit = res.final_fit if after else res.base_fit
+    fig, ax = plt.subplots(figsize=(7.5, 4.8))
+    for i, name in enumerate(res.data.names):
+        held = i in res.hold_idx
+        d, f = res.data.curves[i]
+        ax.plot(d, f, lw=0.8, alpha=0.8, ls="--" if held else "-",
+                label=f"{name}{' (held out)' if held else ''}")
+    ax.plot(grid, res.data.on_grid[res.fit_idx].mean(0), color="k", lw=1.6, label="measured mean (fit set)")
+    ax.plot(grid, fit.curve, color="tab:red", lw=2.2,
+            label="model" + (f" + {res.winner.name}" if after and res.winner else " (base fit)"))
+    if res.verify.get("improved" if after else "base"):
+        for j, c in enumerate(res.verify["improved" if after else "base"]):
+            ax.plot(grid, c, color="tab:red", lw=0.8, ls=":", label="simulated check" if j == 0 else None)
+    ax.set_xlim(0, grid[-1])
+    ax.set_xlabel("displacement (mm)")
+    ax.set_ylabel("force (N)")
+    ax.set_title("after: " + (res.winner.name if res.winner else "no effect added") if after
+                 else "before: base model fitted")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    tio.write_png(fig, path)
+    plt.close(fig)
+    return Path(path)
+
+
+def plot_residual(res, path) -> Path:
+    plt = _plt()
+    grid = res.grid_mm
+    fig, ax = plt.subplots(figsize=(7.5, 4.2))
+    for i, name in enumerate(res.data.names):
+        ax.plot(grid, res.data.on_grid[i] - res.base_fit.curve, lw=0.8, alpha=0.7,
+                ls="--" if i in res.hold_idx else "-", label=name)
+    mean_res = res.data.on_grid[res.fit_idx].mean(0) - res.base_fit.curve
+    ax.plot(grid, mean_res, color="k", lw=2, label="mean (fit set), base model")
+    if res.final_fit is not None:
+        ax.plot(grid, res.data.on_grid[res.fit_idx].mean(0) - res.final_fit.curve, color="tab:red",
+                lw=2, label=f"mean, with {res.winner.name}")
+    sd = res.surrogate_sd if hasattr(res, "surrogate_sd") else None
+    if sd is not None:
+        ax.fill_between(grid, -sd, sd, color="0.8", alpha=0.5, label="packing-seed sd")
+    ax.axhline(0, color="0.3", lw=0.8)
+    ax.set_xlim(0, grid[-1])
+    ax.set_xlabel("displacement (mm)")
+    ax.set_ylabel("measured - simulated force (N)")
+    ax.set_title("residual")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    tio.write_png(fig, path)
+    plt.close(fig)
+    return Path(path)
+
+
+# --------------------------------------------------------------------------- markdown
+
+def _f(v, spec=".4g", unit=""):
+    if v is None:
+        return "-"
+    return f"{v:{spec}}{(' ' + unit) if unit else ''}"
+
+
+def _err_rows(label, e):
+    if not e:
+        return []
+    return [f"| {label} | {_f(e.get('rupture_force_error_N'), '+.3g', 'N')} "
+            f"({_f(100 * e['rupture_force_abs_rel_error'] if e.get('rupture_force_abs_rel_error') is not None else None, '.1f', '%')}) "
+            f"| {_f(e.get('rupture_displacement_error_mm'), '+.3g', 'mm')} "
+            f"({_f(100 * e['rupture_displacement_abs_rel_error'] if e.get('rupture_displacement_abs_rel_error') is not None else None, '.1f', '%')}) "
+            f"| {_f(e.get('curve_nrmse'), '.3f')} | {e.get('n_specimens')} |"]
+
+
+def markdown(rep: dict) -> str:
+    L = [f"# tdem loop report", "", f"Scene: `{rep['scene']}`"
+         + (f" with `{' '.join(rep['base_overrides'])}`" if rep["base_overrides"] else ""), "",
+         f"Specimens used for fitting: {', '.join(rep['specimens']['fit'])}; held out: "
+         f"{', '.join(rep['specimens']['holdout']) or 'none'}.", ""]
+    if rep["effect"]:
+        L += [f"## Result: add **{rep['effect']}**", "",
+              f"Residual signature it explains: {rep['effect_signature']}.", "",
+              "| parameter | value | sd | unit |", "| --- | --- | --- | --- |"]
+        for k, p in rep["parameters"].items():
+            L.append(f"| {k} | {p['value']:.4g} | {_f(p['sd'])} | {p['unit']} |")
+        if rep.get("comparable_candidates"):
+            L += ["", "Within 2 AIC units (comparable support; the held-out specimens decided): "
+                  + ", ".join(rep["comparable_candidates"]) + "."]
+        L += ["", "Base parameters refitted with it: "
+              + ", ".join(f"{k} = {v:.4g}" for k, v in rep["refit_base_parameters"].items()), ""]
+    else:
+        L += ["## Result: no effect added", "",
+              "No candidate improved the fit significantly (likelihood-ratio test with Bonferroni "
+              "correction, lower AIC and lower held-out chi2 all required), so the model stays as "
+              "fitted: the residual is within what specimen scatter and packing seeds explain.", ""]
+    L += ["## Base fit", "", f"chi2 = {rep['base']['chi2']:.2f} on {rep['n_bins']} bins, AIC = "
+          f"{rep['base']['aic']:.2f}, held-out chi2 = {_f(rep['base']['holdout_chi2'], '.2f')}", "",
+          "| parameter | fitted | sd | bounds | scene value |", "| --- | --- | --- | --- | --- |"]
+    for k, p in rep["base"]["parameters"].items():
+        L.append(f"| {k} | {p['value']:.4g} | {_f(p['sd'])} | {p['bounds'][0]:.4g} - {p['bounds'][1]:.4g} "
+                 f"| {p['scene_value']:.4g} |")
+    L += ["", "## Residual of the base fit (measured - simulated, fit set)", "",
+          "| quantity | measured | simulated | residual | 1-sd uncertainty |", "| --- | --- | --- | --- | --- |"]
+    for q, r in rep["residual"]["scalars_fit"].items():
+        if r is None:
+            L.append(f"| {q} | - | - | - | - |")
+        else:
+            L.append(f"| {q} | {r['measured']:.4g} | {r['simulated']:.4g} | {r['residual']:+.4g} | "
+                     f"{r['uncertainty']:.3g} |")
+    L += ["", "Uncertainty: specimen sd / sqrt(n) and packing-seed sd / sqrt(n_seeds) in quadrature.", "",
+          "## Candidates", "",
+          "| effect | kind | k | chi2 | dAIC | LR p | held-out chi2 | parameters | verdict |",
+          "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for c in sorted(rep["candidates"], key=lambda c: c["aic"]):
+        ps = ", ".join(f"{k} = {p['value']:.4g} +- {_f(p['sd'], '.2g')}" for k, p in c["parameters"].items())
+        L.append(f"| {c['name']} | {c['kind']} | {c['n_params']} | {c['chi2']:.2f} | {c['delta_aic']:+.2f} "
+                 f"| {c['lr_p_value']:.2g} | {_f(c['holdout_chi2'], '.2f')} | {ps} | {c['verdict']} |")
+    L += ["", f"Significance level {rep['alpha']} / {rep['bonferroni_m']} candidates.", "",
+          "## Errors before and after", "",
+          "| model, specimens | rupture force error (mean abs) | deformation at rupture error (mean abs) "
+          "| curve NRMSE | n |", "| --- | --- | --- | --- | --- |"]
+    for when in ("error_before", "error_after"):
+        e = rep.get(when)
+        if e:
+            tag = "before" if when == "error_before" else "after"
+            L += _err_rows(f"{tag}, fit", e["fit"]) + _err_rows(f"{tag}, held out", e["holdout"])
+    if rep.get("verified"):
+        L += ["", "Checked by simulation at the fitted values (seeds "
+              f"{rep['verified']['base']['seeds']}):", ""]
+        L += ["| model, specimens | rupture force error | deformation error | curve NRMSE | n |",
+              "| --- | --- | --- | --- | --- |"]
+        for label, v in rep["verified"].items():
+            L += _err_rows(f"{label} (simulated), fit", v["fit"]) + _err_rows(f"{label} (simulated), held out", v["holdout"])
+    t = rep["timing"]
+    L += ["", "## Cost", "", f"{t['simulations']} surrogate design runs ({t['simulations_run']} simulated now, "
+          f"the rest from the cache), simulation wall time {t['simulation_wall_s']:.0f} s, total "
+          f"{_f(t['total_wall_s'], '.0f', 's')}.", "",
+          "Plots: curves_before.png, curves_after.png, residual.png.", ""]
+    return "\n".join(L)
+
+
+def write_outputs(res, cfg, out_dir) -> dict:
+    from tdem.loop.loop import scene_overrides_for
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    rep = res.report
+    base = [__import__("tdem.loop.catalogue", fromlist=["FreeParam"]).FreeParam(
+        k, p["unit"], p["bounds"][0], p["bounds"][1], p["scene_value"]) for k, p in rep["base"]["parameters"].items()]
+    fitted = list(cfg.base_overrides) + scene_overrides_for(base, res.base_fit.values, None)
+    write_scene(cfg.scene_path, fitted, out / "fitted_scene.toml",
+                ["tdem loop: the base scene with its free parameters fitted (no effect added)"])
+    files = ["fitted_scene.toml"]
+    if res.winner is not None:
+        vals = res.final_fit.values
+        ov = list(cfg.base_overrides) + scene_overrides_for(base, vals, res.winner)
+        header = [f"tdem loop: base scene + fitted keys + effect '{res.winner.name}'"]
+        if res.winner.kind != "specimen":
+            header.append(f"measuring-chain effect '{res.winner.name}' (not a scene key; apply it to "
+                          f"simulated curves, tdem.loop.effects):")
+            header += [f"  {p.name} = {vals[p.name]:.6g} {p.unit}" for p in res.winner.params]
+        write_scene(cfg.scene_path, ov, out / "improved_scene.toml", header)
+        files.append("improved_scene.toml")
+    plot_curves(res, out / "curves_before.png", after=False)
+    plot_curves(res, out / "curves_after.png", after=True)
+    plot_residual(res, out / "residual.png")
+    files += ["curves_before.png", "curves_after.png", "residual.png", "report.md", "loop_report.json"]
+    rep["files"] = files
+    tio.write_text(out / "report.md", markdown(rep))
+    tio.write_json(out / "loop_report.json", rep)
+    return rep
+
+
+# --------------------------------------------------------------------------- summary-statistics loop
+
+def summary_markdown(rep: dict) -> str:
+    L = ["# tdem loop report (summary statistics)", "",
+         f"Scene: `{rep['scene']}`" + (f" with `{' '.join(rep['base_overrides'])}`" if rep["base_overrides"] else ""),
+         f"Data: {rep['source']}", "", "| target | mean | sd | n | sigma used |", "| --- | --- | --- | --- | --- |"]
+    for q, t in rep["targets"].items():
+        L.append(f"| {q} | {t['mean']:.4g} | {t['sd']:.4g} | {t['n']} | {t['sigma_of_mean_and_seeds']:.3g} |")
+    b = rep["base"]
+    L += ["", f"Base fit: chi2 = {b['chi2']:.2f}, "
+          + ", ".join(f"{k} = {p['value']:.4g} {p['unit']}" for k, p in b["parameters"].items())
+          + "; predicted " + ", ".join(f"{q} = {_f(v)}" for q, v in b["predicted"].items()), "",
+          "Residual (measured - simulated): " + ", ".join(f"{q} = {_f(v, '+.4g')}" for q, v in rep["residual"].items()),
+          ""]
+    if rep["effect"]:
+        L += [f"**Effect added: {rep['effect']}** (clear of the others by at least 2 AIC units).", ""]
+    elif rep["explaining_candidates"]:
+        L += ["**No single effect added**: these candidates explain the statistics significantly but "
+              "within 2 AIC units of each other, so summary statistics cannot tell them apart "
+              "(curves or held-out specimens can): " + ", ".join(rep["explaining_candidates"]) + ".", ""]
+    else:
+        L += ["**No effect added**: no candidate improves the fit significantly.", ""]
+    L += ["| effect | kind | chi2 | dAIC | LR p | parameters | predicted | verdict |",
+          "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for c in sorted(rep["candidates"], key=lambda c: c["aic"]):
+        ps = ", ".join(f"{k} = {p['value']:.4g}" for k, p in c["parameters"].items())
+        bp = ", ".join(f"{k.split('.')[-1]} = {v:.4g}" for k, v in c["base_parameters"].items())
+        pr = ", ".join(f"{q} = {_f(v)}" for q, v in c["predicted"].items())
+        L.append(f"| {c['name']} | {c['kind']} | {c['chi2']:.2f} | {c['delta_aic']:+.2f} | {c['lr_p_value']:.2g} "
+                 f"| {ps}; {bp} | {pr} | {c['verdict']} |")
+    t = rep["timing"]
+    L += ["", f"Cost: {t['simulations']} design runs ({t['simulations_run']} simulated now), simulation "
+          f"wall time {t['simulation_wall_s']:.0f} s, total {t['total_wall_s']:.0f} s.", ""]
+    return "\n".join(L)
+
+
+def write_summary_outputs(rep: dict, cfg, out_dir) -> dict:
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    rep["files"] = ["report.md", "loop_report.json"]
+    tio.write_text(out / "report.md", summary_markdown(rep))
+    tio.write_json(out / "loop_report.json", rep)
+    return rep

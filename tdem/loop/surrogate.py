@@ -1,0 +1,118 @@
+"""Surrogate of the simulated force-displacement curve for the loop's fits.
+
+A curve is represented by its force on a fixed displacement grid (mm). The
+surrogate is a *main-effects response surface*:
+
+    F(g; theta) = mean_s F(g; theta_0, seed s) + sum_p dF_p(g; theta_p)
+
+* the centre theta_0 (base parameters at the scene's values, every
+  candidate effect absent) is run with several packing seeds; their mean
+  is the centre curve and their spread the model's seed scatter;
+* each parameter p is run alone at its design levels with the first seed;
+  dF_p(theta_p) is the difference from the first seed's centre curve
+  (common random numbers: the same packing, so the difference is the
+  parameter's and not the packing's), interpolated piecewise-linearly
+  between levels and zero at the reference value. No extrapolation: fits
+  stay within the design range.
+
+Interactions between parameters are ignored (first order). The loop checks
+the fitted model afterwards with a real simulation when asked
+(``--verify-runs``), which measures that error.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Dict, List, Mapping, Sequence, Tuple
+
+import numpy as np
+
+from tdem.measure.curve import resample
+
+
+def curve_on_grid(displacement_mm, force_N, grid_mm) -> np.ndarray:
+    """Force on the grid; a curve starting after 0 mm is extended by the origin (no force)."""
+    d = np.asarray(displacement_mm, float)
+    f = np.asarray(force_N, float)
+    if d.size and d.min() > 0:
+        d, f = np.concatenate([[0.0], d]), np.concatenate([[0.0], f])
+    return resample(d, f, grid_mm)
+
+
+@dataclass
+class ParamResponse:
+    name: str
+    values: np.ndarray        # sorted design values including the reference
+    deltas: np.ndarray        # (n_values, n_grid) force change from the centre, 0 at the reference
+    reference: float
+
+    def delta(self, x: float) -> np.ndarray:
+        v = self.values
+        x = float(np.clip(x, v[0], v[-1]))
+        i = int(np.clip(np.searchsorted(v, x) - 1, 0, v.size - 2))
+        w = (x - v[i]) / (v[i + 1] - v[i])
+        return (1.0 - w) * self.deltas[i] + w * self.deltas[i + 1]
+
+
+@dataclass
+class CurveSurrogate:
+    grid_mm: np.ndarray
+    centre_runs: np.ndarray               # (n_seeds, n_grid)
+    responses: Dict[str, ParamResponse] = field(default_factory=dict)
+
+    @property
+    def centre(self) -> np.ndarray:
+        return self.centre_runs.mean(axis=0)
+
+    @property
+    def seed_sd(self) -> np.ndarray:
+        if self.centre_runs.shape[0] < 2:
+            return np.zeros(self.grid_mm.size)
+        return self.centre_runs.std(axis=0, ddof=1)
+
+    @property
+    def n_seeds(self) -> int:
+        return int(self.centre_runs.shape[0])
+
+    def predict(self, values: Mapping[str, float]) -> np.ndarray:
+        f = self.centre.copy()
+        for name, x in values.items():
+            r = self.responses.get(name)
+            if r is None:
+                raise KeyError(f"the surrogate has no response for '{name}'")
+            f += r.delta(x)
+        return f
+
+
+def design_overrides(base_overrides: Sequence[str], seeds: Sequence[int],
+                     params: Sequence[Tuple[str, float, Sequence[float], object]]) -> List[List[str]]:
+    """Override sets of every design run: centre per seed, then each level of each parameter.
+
+    ``params`` rows are (name, reference, levels, to_overrides) where
+    ``to_overrides(value) -> list of --set strings``.
+    """
+    base = list(base_overrides)
+    sets = [base + [f"simulation.seed={s}"] for s in seeds]
+    for name, ref, levels, to_ov in params:
+        for v in levels:
+            sets.append(base + [f"simulation.seed={seeds[0]}"] + list(to_ov(v)))
+    return sets
+
+
+def build_surrogate(grid_mm, curves: Sequence[Tuple[np.ndarray, np.ndarray]], n_seeds: int,
+                    params: Sequence[Tuple[str, float, Sequence[float], object]]) -> CurveSurrogate:
+    """Assemble from the curves of :func:`design_overrides`, in the same order."""
+    grid = np.asarray(grid_mm, float)
+    on_grid = [curve_on_grid(d, f, grid) for d, f in curves]
+    for k, c in enumerate(on_grid):
+        if not np.all(np.isfinite(c)):
+            raise ValueError(f"design run {k} does not reach {grid[-1]:.3g} mm")
+    centre = np.array(on_grid[:n_seeds])
+    sur = CurveSurrogate(grid, centre)
+    k = n_seeds
+    for name, ref, levels, _ in params:
+        vals = [float(ref)] + [float(v) for v in levels]
+        rows = [np.zeros(grid.size)] + [on_grid[k + j] - centre[0] for j in range(len(levels))]
+        k += len(levels)
+        order = np.argsort(vals)
+        sur.responses[name] = ParamResponse(name, np.array(vals)[order], np.array(rows)[order], float(ref))
+    return sur

@@ -1,0 +1,59 @@
+"""Synthetic "measured" specimens made by tdem itself, for testing the loop.
+
+A synthetic specimen is a simulated curve (any packing seed, any planted
+in-specimen effect, chosen by the caller through the simulation's
+overrides) passed through what a test would add on top:
+
+1. specimen size scatter: a diameter drawn from N(D_model, diameter_sd),
+   applied by geometric similarity (:class:`~tdem.loop.effects.DiameterScaling`);
+2. a planted measuring-chain effect, if any (a list of (Effect, values));
+3. what a displacement-driven machine records (:func:`tdem.loop.loop.recorded`:
+   the crosshead never moves back);
+4. sampling on an even displacement grid and white force noise
+   (:class:`~tdem.loop.effects.MeasurementNoise`).
+
+The loop under test is never told which effect was planted.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import List, Optional, Sequence, Tuple
+
+import numpy as np
+
+from tdem.loop import effects as fx
+from tdem.loop.measured import Specimen
+from tdem.measure.curve import resample
+
+
+def make_specimen(name: str, displacement_mm, force_N, rng: np.random.Generator,
+                  model_diameter_mm: float, diameter_sd_mm: float = 0.0,
+                  chain: Sequence[Tuple[fx.Effect, dict]] = (), noise_sd_N: float = 0.0,
+                  step_mm: float = 0.01) -> Specimen:
+    from tdem.loop.loop import recorded
+
+    d = np.asarray(displacement_mm, float)
+    f = np.asarray(force_N, float)
+    if d.min() > 0:
+        d, f = np.concatenate([[0.0], d]), np.concatenate([[0.0], f])
+    diameter = float(rng.normal(model_diameter_mm, diameter_sd_mm)) if diameter_sd_mm > 0 else model_diameter_mm
+    full = [(fx.DiameterScaling(model_diameter_mm), {"diameter_mm": diameter, "length_ratio": 1.0})]
+    d, f = fx.apply_chain(d, f, full + list(chain))
+    d, f = recorded(d, f)
+    grid = np.arange(0.0, d.max(), step_mm)
+    f = resample(d, f, grid)
+    ok = np.isfinite(f)
+    grid, f = grid[ok], f[ok]
+    if noise_sd_N > 0:
+        f = f + rng.normal(0.0, noise_sd_N, f.shape)
+    return Specimen(name=name, source_file="<synthetic>", displacement_mm=grid, force_N=f)
+
+
+def write_csv(path, spec: Specimen) -> Path:
+    """One specimen as a two-column CSV that :func:`tdem.loop.measured.read_measured` reads."""
+    from tdem.io import write_text
+
+    lines = ["Distance (mm),Force (N)"]
+    lines += [f"{d:.6f},{f:.6f}" for d, f in zip(spec.displacement_mm, spec.force_N)]
+    write_text(path, "\n".join(lines) + "\n")
+    return Path(path)
