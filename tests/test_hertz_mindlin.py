@@ -45,11 +45,14 @@ def run_wall_impact(v_normal, v_tangential=0.0, restitution=1.0, friction=0.0, r
     sim = Simulation(scene)
     overlaps = []
     in_contact = False
-    steps_in_contact = 0
     separated = False
+    steps_in_contact = 0
+    # after it leaves the wall the sphere flies free, so when only the rebound is
+    # needed the run may overshoot the separation by a chunk of steps
+    chunk = 1 if record else 50
     # strongly damped contacts last up to ~1.6 t_c
-    for _ in range(int((3.0 * t_c + gap / v_normal) / dt) + 10):
-        sim.step(1)
+    for _ in range(int((3.0 * t_c + gap / v_normal) / (dt * chunk)) + 10):
+        sim.step(chunk)
         z = sim.positions_m()[0, 2]
         delta = r - z
         if record:

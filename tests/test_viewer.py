@@ -181,8 +181,11 @@ def test_snapshots_round_trip_a_real_run(mini_sim, tmp_path):
         assert np.array_equal(fr["region"], st["region"])
         assert np.array_equal(fr["bond_intact"], b.intact)
         assert series.intact_bonds[k] == np.count_nonzero(b.intact)
-        assert np.allclose(fr["bond_ratio"], np.maximum(np.maximum(b.normal_ratio, np.abs(b.shear_ratio)), 0),
-                           rtol=1e-6, atol=1e-12)
+        # the failure ratio: stresses over their limits and, with separation failure on, the stretch
+        expected = np.maximum(np.maximum(b.normal_ratio, np.abs(b.shear_ratio)), 0)
+        if sim.scene.bond.break_on_separation:
+            expected = np.maximum(expected, b.separation_ratio)
+        assert np.allclose(fr["bond_ratio"], expected, rtol=1e-6, atol=1e-12)
         assert np.allclose(fr["wall_points_m"], wp) and np.allclose(series.wall_points_m[k], wp)
 
 
