@@ -17,7 +17,7 @@ quotes it for the winner.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable, Dict, List, Mapping, Optional, Sequence, Tuple
 
 from tdem.loop import effects as fx

@@ -21,13 +21,13 @@ the pooled variance of the specimens about their mean and of the model's
 packing seeds about theirs (the scatter between nominally equal specimens,
 which both measure), smoothed over neighbouring bins and floored at 2 % of
 the largest mean force. chi^2 = sum of squared standardised residuals. A
-candidate with k extra parameters is scored by AIC = chi^2 + 2 (k_base + k);
-Among significant candidates the lowest AIC wins; candidates within 2 AIC units
-of it count as equally supported and the held-out chi^2 decides between them.
-A candidate's improvement is significant when the likelihood-ratio p-value
+candidate with k extra parameters is scored by AIC = chi^2 + 2 (k_base + k).
+Its improvement is significant when the likelihood-ratio p-value
 P(chi^2_k > chi^2_base - chi^2_cand) is below alpha / (number of candidates)
 (Bonferroni), its AIC is lower than the base model's, and, when specimens
-are held out, the held-out chi^2 drops too.
+are held out, the held-out chi^2 drops too. Among significant candidates the
+lowest AIC wins; candidates within 2 AIC units of it count as equally
+supported and the held-out chi^2 decides between them.
 """
 from __future__ import annotations
 
@@ -52,7 +52,9 @@ from tdem.measure.curve import find_rupture, initial_stiffness, nrmse, post_peak
 
 # --------------------------------------------------------------------------- configuration
 
+CENTRE_MOVED = "base parameter (surrogate centre differs from the scene's value)"
 AIC_TIE = 2.0   # AIC units within which candidates count as equally supported
+
 
 @dataclass
 class LoopConfig:
@@ -118,11 +120,14 @@ def resolve_free(scene_path, free: Sequence[cat.FreeParam], base_overrides=()) -
             raise DataError(f"--free {p.name}: {scene_path} has no key '{p.name}' to fit "
                             f"(write it in the scene first)")
         lo, hi = p.lower, p.upper
-        if ref is None or not lo <= ref <= hi:
-            ref = 0.5 * (lo + hi) if len(p.levels) != 3 else p.levels[1]
+        moved = False
+        if len(p.levels) == 3 and ref != p.levels[1]:
+            ref, moved = p.levels[1], True
+        elif ref is None or not lo <= ref <= hi:
+            ref, moved = 0.5 * (lo + hi), True
         levels = tuple(v for v in (lo, hi) if v != ref)
         unit = raw.split(None, 1)[1] if isinstance(raw, str) and len(raw.split()) > 1 else "scene unit"
-        out.append(cat.FreeParam(p.name, unit, lo, hi, ref, levels, "base parameter"))
+        out.append(cat.FreeParam(p.name, unit, lo, hi, ref, levels, CENTRE_MOVED if moved else "base parameter"))
     return out
 
 
@@ -373,6 +378,8 @@ class LoopResult:
     fit_idx: List[int]
     hold_idx: List[int]
     verify: Dict[str, list] = field(default_factory=dict)
+    surrogate: Optional[CurveSurrogate] = None
+    surrogate_sd: Optional[np.ndarray] = None      # packing-seed sd of the model curve (N)
 
 
 def loading_stop_mm(scene_path, base_overrides):
@@ -412,6 +419,9 @@ def select_candidates(cfg: LoopConfig, geo, rupture_displacement_mm: float,
 def design(cfg: LoopConfig, cands: Sequence[cat.Candidate]):
     """Base parameters, surrogate rows and the override set of every design run."""
     base = resolve_free(cfg.scene_path, cfg.free, cfg.base_overrides)
+    # every run sits at the centre of the base parameters that the scene does not hold already
+    common = list(cfg.base_overrides) + [f"{p.name}={_override_value(p, p.reference)}"
+                                         for p in base if p.description == CENTRE_MOVED]
     rows = [(p.name, p.reference, p.levels, (lambda v, p=p: [f"{p.name}={_override_value(p, v)}"]))
             for p in base]
     for c in cands:
@@ -420,7 +430,7 @@ def design(cfg: LoopConfig, cands: Sequence[cat.Candidate]):
                 rows.append((p.name, p.reference, p.levels,
                              (lambda v, c=c, p=p: c.scene_overrides({**{q.name: q.reference for q in c.params},
                                                                     p.name: v}))))
-    return base, rows, design_overrides(cfg.base_overrides, cfg.seeds, rows)
+    return base, rows, design_overrides(common, cfg.seeds, rows)
 
 
 def design_runs(cfg: LoopConfig) -> List[List[str]]:
@@ -493,7 +503,8 @@ def run_loop(cfg: LoopConfig, specimens, log=print) -> LoopResult:
                                     "bounds": [q.lower, q.upper]} for q in c.params},
             "base_parameters": {q.name: fit.values[q.name] for q in base},
             "chi2": fit.chi2, "delta_chi2": gain, "aic": aic, "delta_aic": aic_base - aic,
-            "lr_p_value": p, "holdout_chi2": fit.holdout_chi2, "significant": bool(sig), "verdict": why})
+            "lr_p_value": p, "holdout_chi2": fit.holdout_chi2, "significant": bool(sig), "verdict": why,
+            "adequate": _adequate(fit.chi2, cfg.n_bins, k_base + k)})
         log(f"  {c.name:<20} chi2 {fit.chi2:8.2f}  dAIC {aic_base - aic:+8.2f}  p {p:.2g}"
             + ("" if fit.holdout_chi2 is None else f"  held-out chi2 {fit.holdout_chi2:.2f}")
             + f"  {why}")
@@ -527,7 +538,8 @@ def run_loop(cfg: LoopConfig, specimens, log=print) -> LoopResult:
         "base": {"parameters": {p.name: {"value": base_fit.values[p.name], "sd": base_fit.sd.get(p.name),
                                          "unit": p.unit, "bounds": [p.lower, p.upper],
                                          "scene_value": p.reference} for p in base},
-                 "chi2": base_fit.chi2, "aic": aic_base, "holdout_chi2": base_fit.holdout_chi2},
+                 "chi2": base_fit.chi2, "aic": aic_base, "holdout_chi2": base_fit.holdout_chi2,
+                 "adequate": _adequate(base_fit.chi2, cfg.n_bins, k_base)},
         "residual": {
             "scalars_fit": scalar_residuals(base_fit.curve, data, fit_idx, meas_sc, seed_sc),
             "scalars_holdout": scalar_residuals(base_fit.curve, data, hold_idx, meas_sc, seed_sc)
@@ -627,13 +639,22 @@ def _grid_search_fit(model: Model, resid, n_per_dim: int = 17) -> Tuple[Dict[str
     return vals(u), min(best_c, float(r.fun))
 
 
+def _adequate(chi2: float, n_data: int, n_params: int, level: float = 0.01) -> bool:
+    """chi^2 within its upper 1 % point (at least one degree of freedom)."""
+    return bool(chi2 <= stats.chi2.ppf(1.0 - level, max(1, n_data - n_params)))
+
+
 def run_summary_loop(cfg: LoopConfig, summary, log=print) -> dict:
     """The loop on summary statistics only (mean +- sd of rupture force, deformation, ...).
 
     With no curves the residual has only its scalar parts. Each target q is
     standardised by sqrt(sd_q^2 / n + seed_sd_q^2 / n_seeds); the fits,
     AIC and likelihood-ratio test are as for curves, without held-out
-    specimens. With two targets and two fitted parameters a fit is exact, so
+    specimens, plus one more condition: a candidate must *explain* the
+    statistics (its chi^2 within the upper 1 % point of chi^2 with
+    max(1, n_targets - n_params) degrees of freedom), since beating a base
+    model that misses the data by far is no evidence for the candidate.
+    With two targets and two fitted parameters a fit is exact, so
     several candidates may explain the data equally: the report lists every
     significant one and names the best only when it stands clear by 2 AIC
     units.
@@ -692,8 +713,9 @@ def run_summary_loop(cfg: LoopConfig, summary, log=print) -> dict:
         gain = bchi2 - chi2
         p = float(stats.chi2.sf(max(gain, 0.0), k))
         aic = chi2 + 2 * (k_base + k)
-        ok = p < cfg.alpha / m_tests and aic < aic_base
-        results.append({"name": c.name, "kind": c.kind, "n_params": k,
+        adequate = _adequate(chi2, len(targets), k_base + k)
+        ok = p < cfg.alpha / m_tests and aic < aic_base and adequate
+        results.append({"name": c.name, "kind": c.kind, "n_params": k, "adequate": adequate,
                         "parameters": {q.name: {"value": vals[q.name], "sd": None, "unit": q.unit,
                                                 "absent_at": q.reference, "bounds": [q.lower, q.upper]}
                                        for q in c.params},
@@ -701,7 +723,8 @@ def run_summary_loop(cfg: LoopConfig, summary, log=print) -> dict:
                         "chi2": chi2, "delta_chi2": gain, "aic": aic, "delta_aic": aic_base - aic,
                         "lr_p_value": p, "holdout_chi2": None, "significant": bool(ok),
                         "verdict": "significant" if ok else ("p >= alpha / m" if p >= cfg.alpha / m_tests
-                                                             else "AIC not lower"),
+                                                             else "AIC not lower" if aic >= aic_base
+                                                             else "still misses the statistics"),
                         **describe_fit(model, vals, chi2)})
         log(f"  {c.name:<20} chi2 {chi2:8.2f}  dAIC {aic_base - aic:+8.2f}  p {p:.2g}  "
             f"{results[-1]['verdict']}")
@@ -719,7 +742,8 @@ def run_summary_loop(cfg: LoopConfig, summary, log=print) -> dict:
                     for q, (m, sd, n) in targets.items()},
         "base": {"parameters": {p.name: {"value": bvals[p.name], "unit": p.unit, "bounds": [p.lower, p.upper],
                                          "scene_value": p.reference} for p in base},
-                 "chi2": bchi2, "aic": aic_base, "predicted": base_pred},
+                 "chi2": bchi2, "aic": aic_base, "predicted": base_pred,
+                 "adequate": _adequate(bchi2, len(targets), k_base)},
         "residual": {q: targets[q][0] - base_pred[q] if base_pred[q] is not None else None for q in targets},
         "effect": winner,
         "explaining_candidates": [r["name"] for r in signif],

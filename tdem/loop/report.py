@@ -13,9 +13,8 @@ import json
 import math
 import tomllib
 from pathlib import Path
-from typing import List, Mapping, Optional, Sequence
+from typing import List, Mapping, Sequence
 
-import numpy as np
 
 from tdem import io as tio
 from tdem.errors import DataError
@@ -138,7 +137,7 @@ def plot_residual(res, path) -> Path:
     if res.final_fit is not None:
         ax.plot(grid, res.data.on_grid[res.fit_idx].mean(0) - res.final_fit.curve, color="tab:red",
                 lw=2, label=f"mean, with {res.winner.name}")
-    sd = res.surrogate_sd if hasattr(res, "surrogate_sd") else None
+    sd = res.surrogate_sd
     if sd is not None:
         ax.fill_between(grid, -sd, sd, color="0.8", alpha=0.5, label="packing-seed sd")
     ax.axhline(0, color="0.3", lw=0.8)
@@ -172,7 +171,7 @@ def _err_rows(label, e):
 
 
 def markdown(rep: dict) -> str:
-    L = [f"# tdem loop report", "", f"Scene: `{rep['scene']}`"
+    L = ["# tdem loop report", "", f"Scene: `{rep['scene']}`"
          + (f" with `{' '.join(rep['base_overrides'])}`" if rep["base_overrides"] else ""), "",
          f"Specimens used for fitting: {', '.join(rep['specimens']['fit'])}; held out: "
          f"{', '.join(rep['specimens']['holdout']) or 'none'}.", ""]
@@ -193,7 +192,9 @@ def markdown(rep: dict) -> str:
               "correction, lower AIC and lower held-out chi2 all required), so the model stays as "
               "fitted: the residual is within what specimen scatter and packing seeds explain.", ""]
     L += ["## Base fit", "", f"chi2 = {rep['base']['chi2']:.2f} on {rep['n_bins']} bins, AIC = "
-          f"{rep['base']['aic']:.2f}, held-out chi2 = {_f(rep['base']['holdout_chi2'], '.2f')}", "",
+          f"{rep['base']['aic']:.2f}, held-out chi2 = {_f(rep['base']['holdout_chi2'], '.2f')}"
+          f" ({'within' if rep['base'].get('adequate') else 'beyond'} the 1 % point of chi2 with "
+          f"{rep['n_bins']} - k degrees of freedom)", "",
           "| parameter | fitted | sd | bounds | scene value |", "| --- | --- | --- | --- | --- |"]
     for k, p in rep["base"]["parameters"].items():
         L.append(f"| {k} | {p['value']:.4g} | {_f(p['sd'])} | {p['bounds'][0]:.4g} - {p['bounds'][1]:.4g} "
@@ -290,6 +291,11 @@ def summary_markdown(rep: dict) -> str:
         L += ["**No single effect added**: these candidates explain the statistics significantly but "
               "within 2 AIC units of each other, so summary statistics cannot tell them apart "
               "(curves or held-out specimens can): " + ", ".join(rep["explaining_candidates"]) + ".", ""]
+    elif not any(c.get("adequate") for c in rep["candidates"]) and not b.get("adequate"):
+        L += ["**No effect added**: the base model misses the statistics far beyond their "
+              "uncertainty and no candidate brings it within reach (chi^2 above its 1 % point for "
+              "every one). The residual is beyond what the catalogue expresses: fix the base model "
+              "first (e.g. free parameters with a wider range).", ""]
     else:
         L += ["**No effect added**: no candidate improves the fit significantly.", ""]
     L += ["| effect | kind | chi2 | dAIC | LR p | parameters | predicted | verdict |",

@@ -120,8 +120,7 @@ class SimCache:
             self.folder.mkdir(parents=True, exist_ok=True)
             jobs = list(todo.items())
             if self.workers == 1 or len(jobs) == 1:
-                from tdem.run import run_scene_file  # noqa: F401 - same process, one ti.init
-                for k, o in jobs:
+                for k, o in jobs:  # in this process: one ti.init for all of them
                     self._finish(k, *_worker(scene_path, str(self._entry(k)), o))
             else:
                 ctx = multiprocessing.get_context("spawn")

@@ -1,0 +1,251 @@
+"""tdem loop: planted-effect recovery on synthetic specimens made by tdem itself.
+
+One session fixture simulates, once and in one parallel batch, the loop's
+surrogate design on the mini scene (3 packing seeds at the centre, 2 levels
+of the base stiffness, one level per in-specimen candidate) and four
+"measured" packings (seeds 11-14, never used by the model) with and without
+two planted in-specimen effects. Each test then builds specimens from those
+curves with diameter scatter (sd 0.2 mm) and load-cell noise (sd 0.01 N,
+about 1 % of the peak), plants at most one effect the loop is not told
+about, and checks that the loop names it, recovers its parameter within the
+stated tolerance and cuts the error - and adds nothing when nothing was
+planted.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+
+import numpy as np
+import pytest
+
+from tdem.loop import catalogue as cat
+from tdem.loop import effects as fx
+from tdem.loop import loop as lp
+from tdem.loop import report as rp
+from tdem.loop import synthetic as syn
+from tdem.loop.simcache import SimCache
+from tdem.loop.surrogate import build_surrogate
+
+SCENE = "scenes/orss_mini.toml"
+STOP = "walls.1.stop_displacement=3.5 mm"
+MEASURED_SEEDS = (11, 12, 13, 14)
+CANDIDATES = ["frame_compliance", "seating_toe", "diameter_scaling", "cortex_stiffness",
+              "cortex_strength", "bond_damping", "strength_scatter"]
+LEVELS = {"bond.cortex_stiffness_factor": (4.0,), "bond.cortex_strength_factor": (2.0,),
+          "bond.damping_ratio": (0.3,), "bond.strength_scatter": (0.6,)}
+PLANTED_SPECIMEN = {"none": [], "cortex_stiffness": ["bond.cortex_stiffness_factor=3"],
+                    "strength_scatter": ["bond.strength_scatter=0.45"]}
+
+
+def _config(cache_dir, **kw):
+    return lp.LoopConfig(SCENE, [lp.parse_free("bond.normal_stiffness_per_area=4.0e7:5.2e7")],
+                         candidates=CANDIDATES, levels=LEVELS, seeds=(1, 2, 3), holdout=1,
+                         cache_dir=str(cache_dir), base_overrides=(STOP,), workers=2, **kw)
+
+
+def _measured_sets(planted):
+    return [[STOP, f"simulation.seed={s}"] + PLANTED_SPECIMEN[planted] for s in MEASURED_SEEDS]
+
+
+@pytest.fixture(scope="session")
+def sims(tmp_path_factory):
+    # TDEM_LOOP_TEST_CACHE=DIR keeps the simulations between sessions (development only)
+    cache_dir = os.environ.get("TDEM_LOOP_TEST_CACHE") or tmp_path_factory.mktemp("loop_sims")
+    cache = SimCache(cache_dir, workers=2)
+    sets = lp.design_runs(_config(cache_dir))
+    for planted in PLANTED_SPECIMEN:
+        sets += _measured_sets(planted)
+    cache.simulate(SCENE, sets)
+    return cache_dir
+
+
+def _specimens(cache_dir, planted="none", chain=(), rng_seed=5):
+    curves = SimCache(cache_dir).simulate(SCENE, _measured_sets(planted))
+    rng = np.random.default_rng(rng_seed)
+    return [syn.make_specimen(f"{planted}{i}", c.displacement_mm, c.force_N, rng, 15.0,
+                              diameter_sd_mm=0.2, chain=list(chain), noise_sd_N=0.01)
+            for i, c in enumerate(curves)]
+
+
+def _loop(cache_dir, specimens):
+    return lp.run_loop(_config(cache_dir), specimens, log=lambda *a: None)
+
+
+def _assert_error_cut(rep):
+    before, after = rep["error_before"], rep["error_after"]
+    for part in ("fit", "holdout"):
+        assert after[part]["curve_nrmse"] < before[part]["curve_nrmse"], part
+    assert abs(after["fit"]["rupture_force_error_N"]) <= abs(before["fit"]["rupture_force_error_N"]) + 0.02
+
+
+# --------------------------------------------------------------------------- cheap parts
+
+def test_catalogue_has_every_required_effect(capsys):
+    from tdem.cli import main
+
+    assert main(["loop", "--list-effects"]) == 0
+    text = capsys.readouterr().out
+    for name in ("frame_compliance", "seating_toe", "diameter_scaling", "elliptical_section",
+                 "cortex_stiffness", "cortex_strength", "bond_damping", "strength_scatter"):
+        assert f"{name}  [" in text
+    assert "residual signature" in text
+
+
+def test_ellipse_keeps_area_and_platen_gap():
+    geo = cat.SceneGeometry(15.0, (0.0, 0.0, 7.5), 1, (0.0, 0.0, 15.02), 0.0)
+    c = cat.build_catalogue(geo, 2.0, 1.0)["elliptical_section"]
+    ov = c.scene_overrides({"section_aspect": 1.21})
+    # 2a = 15 / 1.1, 2b = 15 x 1.1: area pi a b unchanged; top platen 0.02 mm above the new top
+    assert ov[0] == 'bodies.0.axes=["13.6364 mm", "16.5 mm"]'
+    assert ov[1] == 'bodies.0.center=["0 mm", "0 mm", "8.25 mm"]'
+    assert ov[2] == 'walls.1.point=["0 mm", "0 mm", "16.52 mm"]'
+
+
+def test_surrogate_interpolates_between_levels_without_extrapolating():
+    grid = np.linspace(0.1, 1.0, 10)
+    # force = k x d with k = 1 at the reference 0 and k = 3 at the level 1: linear in between
+    curves = [(grid, grid), (grid, 1.1 * grid), (grid, 3.0 * grid)]
+    sur = build_surrogate(grid, curves, 2, [("k", 0.0, (1.0,), None)])
+    assert np.allclose(sur.centre, 1.05 * grid)
+    assert np.allclose(sur.seed_sd, np.std([grid, 1.1 * grid], axis=0, ddof=1))
+    assert np.allclose(sur.predict({"k": 0.5}), 1.05 * grid + 1.0 * grid)
+    assert np.allclose(sur.predict({"k": 2.0}), sur.predict({"k": 1.0}))   # clipped to the design range
+
+
+def test_recorded_curve_never_moves_back():
+    # specimen snaps from 1 N to 0.2 N at s = 1 mm; a 1 N/mm frame in series
+    s = np.array([0.0, 0.5, 1.0, 1.01, 1.5])
+    f = np.array([0.0, 0.5, 1.0, 0.2, 0.7])
+    d, fr = lp.recorded(*fx.apply_chain(s, f, [(fx.FrameCompliance(), {"k_frame_N_per_mm": 1.0})]))
+    # u = s + F: 0, 1, 2, 1.21 (crosshead cannot go back: dropped), 2.2
+    assert np.allclose(d, [0.0, 1.0, 2.0, 2.2])
+    assert np.allclose(fr, [0.0, 0.5, 1.0, 0.7])
+
+
+def test_improved_scene_writer_round_trips(tmp_path):
+    from tdem.scene import load_scene, scene_hash
+
+    ov = [STOP, "bond.cortex_stiffness_factor=2.5", 'bodies.0.axes=["15.5 mm", "14.5 mm"]']
+    path = rp.write_scene(SCENE, ov, tmp_path / "s.toml", ["a comment"])
+    assert path.read_text().startswith("# a comment")
+    assert scene_hash(load_scene(path)) == scene_hash(load_scene(SCENE, ov))
+
+
+def test_parse_free_rejects_bad_ranges():
+    from tdem.errors import DataError
+
+    p = lp.parse_free("bond.normal_stiffness_per_area=3e7:7e7")
+    assert (p.lower, p.upper) == (3e7, 7e7)
+    for bad in ("bond.normal_stiffness_per_area", "k=7:3", "k=a:b", "k=1"):
+        with pytest.raises(DataError):
+            lp.parse_free(bad)
+
+
+# --------------------------------------------------------------------------- planted effects
+
+def test_no_planted_effect_adds_nothing(sims):
+    rep = _loop(sims, _specimens(sims)).report
+    assert rep["effect"] is None
+    assert rep["error_after"] is None
+    assert not any(c["significant"] for c in rep["candidates"])
+    # the base fit stays near the calibrated stiffness the specimens were made with
+    k = rep["base"]["parameters"]["bond.normal_stiffness_per_area"]["value"]
+    assert k == pytest.approx(4.61e7, rel=0.1)
+
+
+def test_planted_seating_toe(sims):
+    chain = [(fx.SeatingToe(), {"d_toe_mm": 0.6})]
+    rep = _loop(sims, _specimens(sims, chain=chain)).report
+    assert rep["effect"] == "seating_toe"
+    assert rep["parameters"]["d_toe_mm"]["value"] == pytest.approx(0.6, rel=0.2)   # stated tolerance 20 %
+    _assert_error_cut(rep)
+    # the toe moves the deformation at rupture by d_toe / 2 and not the rupture force
+    r = rep["residual"]["scalars_fit"]["rupture_displacement_mm"]
+    assert r["residual"] > 0
+
+
+def test_planted_frame_compliance(sims):
+    chain = [(fx.FrameCompliance(), {"k_frame_N_per_mm": 2.0})]       # 0.5 mm/N
+    rep = _loop(sims, _specimens(sims, chain=chain)).report
+    assert rep["effect"] == "frame_compliance"
+    assert rep["parameters"]["compliance_mm_per_N"]["value"] == pytest.approx(0.5, rel=0.25)
+    _assert_error_cut(rep)
+
+
+def test_planted_cortex_stiffness(sims):
+    rep = _loop(sims, _specimens(sims, planted="cortex_stiffness")).report
+    assert rep["effect"] == "cortex_stiffness"
+    # planted 3; the surrogate is linear between the design levels 1 and 4: tolerance 35 %
+    assert rep["parameters"]["bond.cortex_stiffness_factor"]["value"] == pytest.approx(3.0, rel=0.35)
+    _assert_error_cut(rep)
+
+
+def test_planted_strength_scatter(sims):
+    rep = _loop(sims, _specimens(sims, planted="strength_scatter")).report
+    assert rep["effect"] == "strength_scatter"
+    assert rep["parameters"]["bond.strength_scatter"]["value"] == pytest.approx(0.45, rel=0.35)
+    _assert_error_cut(rep)
+
+
+def test_cli_writes_report_plots_and_a_loadable_scene(sims, tmp_path):
+    from tdem.cli import main
+    from tdem.scene import load_scene
+
+    files = [str(syn.write_csv(tmp_path / f"toe{i}.csv", s)) for i, s in
+             enumerate(_specimens(sims, chain=[(fx.SeatingToe(), {"d_toe_mm": 0.6})]))]
+    out = tmp_path / "out"
+    argv = ["loop", "--scene", SCENE, "--measured", *files, "--out", str(out), "--set", STOP,
+            "--free", "bond.normal_stiffness_per_area=4.0e7:5.2e7",
+            "--effects", "seating_toe,frame_compliance,cortex_stiffness",
+            "--levels", "bond.cortex_stiffness_factor=4", "--seeds", "1,2,3",
+            "--cache", str(sims), "--verify-runs", "0"]
+    assert main(argv) == 0
+    rep = json.loads((out / "loop_report.json").read_text())
+    for key in ("effect", "parameters", "error_before", "error_after", "candidates"):
+        assert key in rep
+    assert rep["effect"] == "seating_toe"
+    assert {c["name"] for c in rep["candidates"]} == {"seating_toe", "frame_compliance", "cortex_stiffness"}
+    for png in ("curves_before.png", "curves_after.png", "residual.png"):
+        assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "seating_toe" in (out / "report.md").read_text()
+    scene = load_scene(out / "improved_scene.toml")
+    k = rep["refit_base_parameters"]["bond.normal_stiffness_per_area"]
+    assert scene.bond.normal_stiffness_per_area_N_per_m3 == pytest.approx(k, rel=1e-6)
+    assert not math.isnan(k)
+
+
+def test_cli_errors_are_one_line(tmp_path, capsys):
+    from tdem.cli import main
+
+    assert main(["loop", "--scene", SCENE]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("tdem: error: tdem loop needs --measured, --out")
+    assert err.count("\n") == 1
+
+
+def test_summary_statistics_loop(sims):
+    from tdem.loop.measured import MeasuredSummary, Stat
+
+    specs = _specimens(sims)
+    sc = [lp.scalars(s.displacement_mm, s.force_N) for s in specs]
+    f = [s["rupture_force_N"] for s in sc]
+    d = [s["rupture_displacement_mm"] for s in sc]
+
+    def summary(shift_mm, sd_mm, n):
+        return MeasuredSummary("test", n, {
+            "rupture_force_N": Stat(float(np.mean(f)), float(np.std(f, ddof=1))),
+            "rupture_displacement_mm": Stat(float(np.mean(d)) + shift_mm, sd_mm)})
+
+    quiet = lambda *a: None  # noqa: E731
+    rep = lp.run_summary_loop(_config(sims), summary(0.0, float(np.std(d, ddof=1)), len(specs)), log=quiet)
+    assert rep["effect"] is None and rep["explaining_candidates"] == []
+    # deformation at rupture 0.8 mm *smaller* than the model's, as in the paper: the measuring
+    # chain only adds displacement (toe: d_toe / 2, frame: F / k), so it cannot explain it
+    rep = lp.run_summary_loop(_config(sims), summary(-0.8, 0.3, 10), log=quiet)
+    assert rep["residual"]["rupture_displacement_mm"] < 0
+    for name, key in (("seating_toe", "d_toe_mm"), ("frame_compliance", "compliance_mm_per_N")):
+        c = next(c for c in rep["candidates"] if c["name"] == name)
+        assert c["parameters"][key]["value"] == pytest.approx(0.0, abs=1e-3)
+        assert name not in rep["explaining_candidates"]
