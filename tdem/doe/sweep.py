@@ -15,7 +15,6 @@ goes on. Failed and incomplete runs are tried again by a rerun.
 from __future__ import annotations
 
 import concurrent.futures as cf
-import json
 import math
 import multiprocessing
 import time

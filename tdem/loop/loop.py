@@ -439,6 +439,19 @@ def design_runs(cfg: LoopConfig) -> List[List[str]]:
     return design(cfg, select_candidates(cfg, geo, 1.0, 1.0))[2]
 
 
+def simulate_design(cfg: LoopConfig, geo, grid, rupture_displacement_mm: float, rupture_force_N: float, log):
+    """Pick the candidates, run (or load) the surrogate's design simulations and build the surrogate."""
+    cands = select_candidates(cfg, geo, rupture_displacement_mm, rupture_force_N)
+    base, rows, sets = design(cfg, cands)
+    cache = SimCache(cfg.cache_dir or "tdem_loop_cache", workers=cfg.workers)
+    log(f"surrogate: {len(sets)} design runs ({len(cfg.seeds)} seeds at the centre)")
+    t_sim = time.perf_counter()
+    sims = cache.simulate(cfg.scene_path, sets)
+    sim_seconds = time.perf_counter() - t_sim
+    sur = build_surrogate(grid, [(s.displacement_mm, s.force_N) for s in sims], len(cfg.seeds), rows)
+    return cands, base, cache, sur, sim_seconds, len(sets)
+
+
 def run_loop(cfg: LoopConfig, specimens, log=print) -> LoopResult:
     """The whole loop on measured curves (``specimens``: objects with name, displacement_mm, force_N)."""
     t0 = time.perf_counter()
@@ -463,14 +476,7 @@ def run_loop(cfg: LoopConfig, specimens, log=print) -> LoopResult:
     f_r = float(np.mean([s["rupture_force_N"] for s in meas_sc if s["rupture_force_N"] is not None]))
     d_r = float(np.mean([s["rupture_displacement_mm"] for s in meas_sc
                          if s["rupture_displacement_mm"] is not None]))
-    cands = select_candidates(cfg, geo, d_r, f_r)
-    base, rows, sets = design(cfg, cands)
-    cache = SimCache(cfg.cache_dir or "tdem_loop_cache", workers=cfg.workers)
-    log(f"surrogate: {len(sets)} design runs ({len(cfg.seeds)} seeds at the centre)")
-    t_sim = time.perf_counter()
-    sims = cache.simulate(cfg.scene_path, sets)
-    sim_seconds = time.perf_counter() - t_sim
-    sur = build_surrogate(grid, [(s.displacement_mm, s.force_N) for s in sims], len(cfg.seeds), rows)
+    cands, base, cache, sur, sim_seconds, n_design_runs = simulate_design(cfg, geo, grid, d_r, f_r, log)
     seed_sc = [scalars(grid, c) for c in sur.centre_runs]
 
     obj = Objective(data, fit_idx, hold_idx, sur, cfg.n_bins)
@@ -558,7 +564,7 @@ def run_loop(cfg: LoopConfig, specimens, log=print) -> LoopResult:
         "error_before": before,
         "error_after": after,
         "candidates": results,
-        "timing": {"simulations": len(sets), "simulations_run": cache.runs_done,
+        "timing": {"simulations": n_design_runs, "simulations_run": cache.runs_done,
                    "simulation_wall_s": sim_seconds, "total_wall_s": None},
     }
     res = LoopResult(report, data, grid, base_fit, final, winner, fit_idx, hold_idx)
@@ -676,14 +682,7 @@ def run_summary_loop(cfg: LoopConfig, summary, log=print) -> dict:
     grid = np.linspace(0.95 * stop_mm / cfg.n_grid, 0.95 * stop_mm, cfg.n_grid)
     f_r = targets["rupture_force_N"][0]
     d_r = targets.get("rupture_displacement_mm", (0.5 * stop_mm,))[0]
-    cands = select_candidates(cfg, geo, d_r, f_r)
-    base, rows, sets = design(cfg, cands)
-    cache = SimCache(cfg.cache_dir or "tdem_loop_cache", workers=cfg.workers)
-    log(f"surrogate: {len(sets)} design runs ({len(cfg.seeds)} seeds at the centre)")
-    t_sim = time.perf_counter()
-    sims = cache.simulate(cfg.scene_path, sets)
-    sim_seconds = time.perf_counter() - t_sim
-    sur = build_surrogate(grid, [(s.displacement_mm, s.force_N) for s in sims], len(cfg.seeds), rows)
+    cands, base, cache, sur, sim_seconds, n_design_runs = simulate_design(cfg, geo, grid, d_r, f_r, log)
     seed_sc = [scalars(grid, c) for c in sur.centre_runs]
     sig = {}
     for q, (m, sd, n) in targets.items():
@@ -755,6 +754,6 @@ def run_summary_loop(cfg: LoopConfig, summary, log=print) -> dict:
                         else None),
         "candidates": results,
         "seed_scalars": seed_sc,
-        "timing": {"simulations": len(sets), "simulations_run": cache.runs_done,
+        "timing": {"simulations": n_design_runs, "simulations_run": cache.runs_done,
                    "simulation_wall_s": sim_seconds, "total_wall_s": time.perf_counter() - t0},
     }
