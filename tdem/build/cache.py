@@ -24,7 +24,9 @@ import numpy as np
 
 from tdem.io import write_json, write_npz
 
-BUILDER_VERSION = "stalk-1"
+# bump whenever the builder would place spheres differently for the same inputs:
+# a packing cached by an older builder must never be served as this one's
+BUILDER_VERSION = "stalk-2"
 
 
 def default_cache_dir() -> Path:
