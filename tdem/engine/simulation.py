@@ -323,13 +323,6 @@ class Simulation:
     def finished(self) -> bool:
         return self.steps >= self._end_step
 
-    def loading_travel_m(self) -> float:
-        """Total travel of the loading wall since the start (prescribed motion)."""
-        if self._loading is None:
-            return 0.0
-        v = np.asarray(self.scene.walls[self._loading].velocity_m_per_s, float)
-        return float(np.linalg.norm(v) * self.time_s)
-
     def step(self, n: int = 1) -> int:
         """Advance up to n steps; stop early when the run is finished. Returns steps done."""
         from tdem.engine.stepper import step_parallel, steps_serial

@@ -31,7 +31,7 @@ class SimulationConfig:
     max_neighbours: int = 24
     # Mass scaling for quasi-static runs: density x this factor (1 = off).
     density_scale: float = 1.0
-    # Steps fused into one kernel launch sequence between host checks.
+    # `tdem view`: time steps between pictures when not chosen automatically
     steps_per_batch: int = 50
     threads: Optional[int] = None        # CPU threads (None: all cores)
     # below this many particles (CPU only) steps run serially, many per kernel launch
