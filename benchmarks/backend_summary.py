@@ -1,12 +1,10 @@
 """Step a scene on one backend and print a JSON summary (helper of gpu_check.sh).
 
-    python benchmarks/backend_summary.py SCENE.toml --backend cpu|cuda --steps N [--replicas R]
+    python benchmarks/backend_summary.py SCENE.toml --backend cpu|cuda --steps N
 
 The summary (platen force, kinetic energy, intact bonds, contacts, centroid
 and a position checksum) is what gpu_check.sh compares between CPU and CUDA.
-With ``--replicas R`` the scene is also run R times one after another with
-seeds 1..R in the same process (tdem has no batched mode yet) and the total
-throughput is reported.
+Batched replicas are measured by benchmarks/batch.py.
 """
 from __future__ import annotations
 
@@ -41,7 +39,6 @@ def main(argv=None) -> int:
     p.add_argument("scene")
     p.add_argument("--backend", choices=("cpu", "cuda"), required=True)
     p.add_argument("--steps", type=int, default=2000)
-    p.add_argument("--replicas", type=int, default=0)
     p.add_argument("--out", required=True, metavar="FILE.json")
     args = p.parse_args(argv)
 
@@ -61,27 +58,6 @@ def main(argv=None) -> int:
     out = {"backend": args.backend, "arch": sim.arch, "scene": args.scene, "build_and_compile_s": build_s,
            "loop_s": loop_s, "steps_per_s": (args.steps - 1) / loop_s, **s}
 
-    if args.replicas:
-        import taichi as ti
-
-        rows = []
-        t_all = time.perf_counter()
-        for seed in range(1, args.replicas + 1):
-            rep = Simulation(load_scene(args.scene, base + [f"simulation.seed={seed}"]))
-            rep.step(1)
-            ti.sync()
-            t0 = time.perf_counter()
-            rep.step(args.steps - 1)
-            ti.sync()
-            dt_s = time.perf_counter() - t0
-            rows.append({"seed": seed, "n_particles": rep.n_particles, "loop_s": dt_s,
-                         "particle_steps_per_s": rep.n_particles * (args.steps - 1) / dt_s})
-            del rep
-        total = time.perf_counter() - t_all
-        out["replicas"] = {"mode": "sequential (no batched mode yet)", "count": args.replicas, "rows": rows,
-                           "total_s_including_setup": total,
-                           "particle_steps_per_s_stepping_only": sum(r["n_particles"] for r in rows) *
-                           (args.steps - 1) / sum(r["loop_s"] for r in rows)}
     out["machine"] = common.machine(common.taichi_threads())
     common.write_json(args.out, out)
     print(json.dumps({k: v for k, v in out.items() if k not in ("position", "machine")}, indent=1))

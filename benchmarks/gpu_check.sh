@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# GPU check of tdem on one NVIDIA GPU: at most 5 minutes (each step has its own timeout: 50 + 80 + 100 + 70 s).
+# GPU check of tdem on one NVIDIA GPU: at most 5 minutes (each step has its own timeout: 50 + 80 + 100 + 100 s).
 #
 #   bash benchmarks/gpu_check.sh [OUT_DIR]      (default OUT_DIR: ${OUT:-bench_gpu})
 #
@@ -9,9 +9,10 @@
 #    functions differ);
 # 2. throughput of the paper stalk (scenes/orss_paper.toml, ~28,000 spheres) on
 #    CUDA: benchmarks/run.py --backend cuda --cases paper,coarse;
-# 3. four replicas of the coarse stalk (seeds 1..4) run one after another in one
-#    process: tdem has no batched mode yet, so this is the sequential baseline a
-#    batched mode would have to beat.
+# 3. a batched ensemble of 27 replicas (seeds 1..27) of the stalk named by
+#    BATCH_SCENE (default the coarse stalk; the paper stalk needs its 27
+#    packings in the carried cache: python benchmarks/prepare_packings.py)
+#    against the same replicas one after another: benchmarks/batch.py.
 # Prints a table; every result is also written as JSON under OUT_DIR.
 set -u
 cd "$(dirname "$0")/.."
@@ -68,21 +69,10 @@ echo "== 2. throughput on CUDA (paper stalk, coarse stalk, packing)"
 timeout 100 "$PY" benchmarks/run.py --backend cuda --cases paper,coarse,packing --reps 3 \
     --out "$OUT_DIR/run_cuda.json" 2> "$OUT_DIR/run_cuda.log" || { echo "run.py on CUDA failed: see $OUT_DIR/run_cuda.log"; STATUS=1; }
 
-echo "== 3. replicas of the coarse stalk, one after another (no batched mode yet)"
-timeout 70 "$PY" benchmarks/backend_summary.py scenes/orss_coarse.toml --backend cuda --steps 500 --replicas 4 \
-    --out "$OUT_DIR/replicas_cuda.json" > "$OUT_DIR/replicas_cuda.log" 2>&1 || { echo "replicas failed: see $OUT_DIR/replicas_cuda.log"; STATUS=1; }
-"$PY" - "$OUT_DIR" <<'EOF'
-import json, sys
-try:
-    r = json.load(open(f"{sys.argv[1]}/replicas_cuda.json"))["replicas"]
-except (OSError, KeyError) as err:
-    print("no replica results:", err); sys.exit(0)
-print(f"{'seed':>4} {'particles':>9} {'loop (s)':>9} {'particle-steps/s':>17}")
-for row in r["rows"]:
-    print(f"{row['seed']:4d} {row['n_particles']:9d} {row['loop_s']:9.3f} {row['particle_steps_per_s']:17.4g}")
-print(f"sequential replicas: {r['particle_steps_per_s_stepping_only']:.4g} particle-steps/s stepping only; "
-      f"{r['total_s_including_setup']:.1f} s in all with setup")
-EOF
+echo "== 3. batched ensemble of 27 replicas vs one after another (${BATCH_SCENE:-scenes/orss_coarse.toml})"
+timeout 100 "$PY" benchmarks/batch.py --backend cuda --scene "${BATCH_SCENE:-scenes/orss_coarse.toml}" --replicas 27 \
+    --steps "${BATCH_STEPS:-200}" --out "$OUT_DIR/batch_cuda.json" 2> "$OUT_DIR/batch_cuda.log" \
+    || { echo "batched run failed: see $OUT_DIR/batch_cuda.log"; STATUS=1; }
 
 echo "== done in $(( $(date +%s) - start )) s; results in $OUT_DIR (status $STATUS)"
 exit $STATUS

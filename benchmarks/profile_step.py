@@ -48,19 +48,19 @@ def main(argv=None) -> int:
     sim = Simulation(load_scene(args.scene, overrides))
     if sim.serial:
         print("note: this scene runs the serial kernel (few particles); phases are timed as parallel kernels")
-    s, dt = sim.s, sim.dt_s
+    s = sim.s
 
     @ti.kernel
-    def k_kick(s: ti.template(), dt: float):
-        kick_drift(s, dt)
+    def k_kick(s: ti.template()):
+        kick_drift(s)
 
     @ti.kernel
     def k_rebuild(s: ti.template()):
         rebuild_neighbours(s)
 
     @ti.kernel
-    def k_forces(s: ti.template(), dt: float):
-        compute_forces(s, dt, 0.5 * dt)
+    def k_forces(s: ti.template()):
+        compute_forces(s, 1.0)
 
     @ti.kernel
     def k_empty():
@@ -86,20 +86,21 @@ def main(argv=None) -> int:
     rebuild_rate = (sim.n_rebuilds - r0) / (sim.steps - st0)
 
     def phases():
-        k_kick(s, dt)
+        k_kick(s)
         k_rebuild(s)
-        k_forces(s, dt)
+        k_forces(s)
 
     separate = timed(phases, n)
-    kick = timed(lambda: k_kick(s, dt), n)
+    kick = timed(lambda: k_kick(s), n)
 
     def forced_rebuild():
-        s.flag_rebuild[None] = 1
+        s.flag_rebuild[0] = 1
+        s.any_rebuild[None] = 1
         k_rebuild(s)
 
     rebuild = timed(forced_rebuild, max(10, n // 5))
     idle_rebuild = timed(lambda: k_rebuild(s), n)
-    forces = timed(lambda: k_forces(s, dt), n)
+    forces = timed(lambda: k_forces(s), n)
     empty = timed(k_empty, 2000)
     # kick_drift moved the state; forces and kicks are consistent again after one rebuild check
     amortised_rebuild = rebuild_rate * rebuild + (1 - rebuild_rate) * idle_rebuild

@@ -139,6 +139,99 @@ def run_scene(scene, out_dir, progress: bool = True, snapshots=None, vtk=None, s
     return summary
 
 
+def run_ensemble(scenes, out_dirs, progress: bool = False) -> list:
+    """Run scenes as one batched ensemble; each gets the outputs of `tdem run` in its own folder.
+
+    The members advance together (:class:`tdem.engine.ensemble.Ensemble`) and
+    each is sampled at exactly the steps a run of its own would sample, so its
+    curve, final state and summary numbers are those of :func:`run_scene`
+    (bitwise on the CPU in f64). Returns, per scene, its summary dict, or the
+    SimulationAborted that ended it (its partial outputs are marked
+    incomplete); one member failing does not stop the others.
+    """
+    from tdem.engine.ensemble import Ensemble
+
+    outs = [Path(d) for d in out_dirs]
+    if len(outs) != len(scenes):
+        raise ValueError("run_ensemble needs one output folder per scene")
+    for o in outs:
+        o.mkdir(parents=True, exist_ok=True)
+        (o / "summary.json").unlink(missing_ok=True)
+    previous = {}
+
+    def on_term(signum, frame):
+        raise KeyboardInterrupt
+
+    try:
+        previous[signal.SIGTERM] = signal.signal(signal.SIGTERM, on_term)
+    except ValueError:  # not the main thread
+        pass
+    bar = None
+    results: list = [None] * len(scenes)
+    try:
+        t_build = time.perf_counter()
+        ens = Ensemble(scenes)
+        build_s = time.perf_counter() - t_build
+        recs = [Recorder(m, o, snapshots=0, vtk=0) for m, o in zip(ens.members, outs)]
+        t0 = time.perf_counter()
+        batch_info = {"size": len(scenes), "particles": int(ens.engine.s.N), "build_time_s": build_s}
+
+        def close(r, error=None):
+            ens.retire(r, error)
+            info = dict(batch_info, index=r, batch_wall_time_s=time.perf_counter() - t0)
+            summary = recs[r].finish(wall_time_s=info["batch_wall_time_s"], build_time_s=build_s, error=error,
+                                     extra={"batch": info})
+            results[r] = summary if error is None else SimulationAborted(
+                f"{error}; partial outputs in {outs[r]} are marked incomplete")
+
+        def sample(r):
+            try:
+                recs[r].sample()
+            except SimulationAborted as exc:
+                close(r, str(exc))
+
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=int(sum(m._end_step for m in ens.members)), unit="step", dynamic_ncols=True,
+                       file=sys.stderr, desc=f"batch of {len(scenes)}")
+        for r in range(len(scenes)):
+            sample(r)
+        try:
+            while True:
+                live = [r for r in ens.live if results[r] is None]
+                for r in range(len(scenes)):
+                    if results[r] is None and r not in live:   # finished (its last sample is taken)
+                        close(r, ens.errors.get(r))
+                if not live:
+                    break
+                target = {r: ens.members[r].steps + recs[r].steps_to_next_sample() for r in live}
+                done = ens.step(min(target[r] - ens.members[r].steps for r in live))
+                if done == 0:
+                    break
+                for r in live:
+                    if results[r] is not None:
+                        continue
+                    if r in ens.errors:
+                        close(r, ens.errors[r])
+                    elif ens.members[r].steps == target[r] or ens.members[r].finished:
+                        sample(r)
+                if bar is not None:
+                    bar.update(done * len(live))
+                    bar.set_postfix_str(f"{len(live)} running, {ens.engine.s.N} particles", refresh=False)
+        except KeyboardInterrupt:
+            for r in range(len(scenes)):
+                if results[r] is None:
+                    close(r, "interrupted (Ctrl-C or SIGTERM)")
+            raise
+    finally:
+        if bar is not None:
+            bar.close()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    return results
+
+
 class Recorder:
     """Samples a running Simulation and writes every output of `tdem run`."""
 
@@ -228,7 +321,7 @@ class Recorder:
                 f"{sim.rayleigh_dt_s:.3g} s, bond {sim.bond_dt_s:.3g} s), a stiffness far above the material's, or "
                 "particles overlapping at the start")
 
-    def finish(self, wall_time_s: float, build_time_s: float, error=None) -> dict:
+    def finish(self, wall_time_s: float, build_time_s: float, error=None, extra=None) -> dict:
         sim = self.sim
         scene = sim.scene
         out = self.out
@@ -285,6 +378,7 @@ class Recorder:
             from tdem.vtk import write_pvd
 
             write_pvd(out / "vtk", self.vtk_entries)
+        summary.update(extra or {})
         tio.write_json(out / "summary.json", summary)
         return summary
 

@@ -59,3 +59,15 @@ def test_lammps_side_by_side_quick_writes_json(tmp_path):
     # the platen has touched the stalk by step 300 in both codes (gap 0.02 mm at 0.1 m/s: ~60 steps)
     assert tdem["top_force_N"][-1] > 0.0 and lammps["top_force_N"][-1] > 0.0
     assert (out.with_suffix(".png")).exists()
+
+
+def test_batch_benchmark_matches_separate_runs(tmp_path):
+    out = tmp_path / "batch.json"
+    _run([str(REPO / "benchmarks" / "batch.py"), "--scene", str(REPO / "scenes" / "orss_mini.toml"),
+          "--replicas", "2", "--steps", "40", "--out", str(out)], tmp_path, timeout=300)
+    report = json.loads(out.read_text())
+    assert report["replicas"] == 2 and len(report["n_particles"]) == 2
+    assert report["particles_total"] == sum(report["n_particles"])
+    # the batched replicas end where the separate runs end, to the last bit (CPU, f64)
+    assert report["max_position_difference_m"] == 0.0
+    assert report["batched_particle_steps_per_s"] > 0 and report["separate_particle_steps_per_s"] > 0

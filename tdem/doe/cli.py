@@ -27,8 +27,9 @@ def register(subparsers) -> None:
     r.add_argument("--out", required=True, help="output folder: runs.sqlite, runs.csv, runs/<run_id>/")
     r.add_argument("--workers", type=_positive_int, default=1, help="local worker processes (default 1)")
     r.add_argument("--scheduler", default=None, help="Dask scheduler address tcp://HOST:PORT (shared file system)")
-    r.add_argument("--batch", type=_positive_int, default=None,
-                   help="at most B runs queued at once (default: 2 x workers locally, all on Dask)")
+    r.add_argument("--batch", type=_positive_int, default=None, metavar="B",
+                   help="advance B design points together in one set of fields (a batched ensemble per "
+                        "worker job; same results as separate runs); default: one run per job")
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
     r.set_defaults(func=_cmd_run)
 
@@ -67,7 +68,8 @@ def register(subparsers) -> None:
     c.add_argument("--validate", type=int, default=3, metavar="N", help="validation packing seeds (0: none)")
     c.add_argument("--workers", type=_positive_int, default=1)
     c.add_argument("--scheduler", default=None)
-    c.add_argument("--batch", type=_positive_int, default=None)
+    c.add_argument("--batch", type=_positive_int, default=None, metavar="B",
+                   help="design points per batched ensemble (see tdem doe run --batch)")
     c.add_argument("--alpha", type=float, default=0.05)
     c.add_argument("--no-progress", action="store_true")
     c.set_defaults(func=_cmd_calibrate)

@@ -70,6 +70,55 @@ def execute_run(spec: dict, out_dir: str, runner: Optional[Runner] = None) -> di
     return result
 
 
+def execute_batch(specs: Sequence[dict], out_dirs: Sequence[str]) -> List[dict]:
+    """Run design points as one batched ensemble (:func:`tdem.run.run_ensemble`); never raises.
+
+    A point whose scene does not load, or that fails on its own, gets its error;
+    the others run. Points that cannot share fields (a different number of
+    walls or materials, bonds formed later) run one after another instead.
+    """
+    from tdem.errors import SceneError, TdemError
+    from tdem.run import run_ensemble
+    from tdem.scene import load_scene
+
+    t0 = time.perf_counter()
+    results = {}
+    scenes, members = [], []
+    for spec, d in zip(specs, out_dirs):
+        try:
+            scenes.append(load_scene(spec["scene_path"], list(spec["overrides"])))
+            members.append((spec, d))
+        except TdemError as err:
+            results[spec["run_id"]] = {"run_id": spec["run_id"], "summary": None, "error": _one_line(err)}
+    if members:
+        try:
+            outcome = run_ensemble(scenes, [d for _, d in members])
+        except SceneError:
+            outcome = None   # these points cannot be batched together: run them one by one
+        except BaseException as err:
+            if isinstance(err, KeyboardInterrupt):
+                raise
+            outcome = [err] * len(members)
+        for k, (spec, d) in enumerate(members):
+            if outcome is None:
+                results[spec["run_id"]] = execute_run(spec, d)
+                continue
+            res = {"run_id": spec["run_id"], "summary": None, "error": None}
+            got = outcome[k]
+            if isinstance(got, dict):
+                res["summary"] = got
+                res["scene_hash"] = str(got.get("scene_hash") or _scene_hash(spec))
+            else:
+                res["error"] = _one_line(got)
+            res["elapsed_s"] = time.perf_counter() - t0
+            results[spec["run_id"]] = res
+    return [results[spec["run_id"]] for spec in specs]
+
+
+def _batched(jobs, size):
+    return [jobs[k:k + size] for k in range(0, len(jobs), size)]
+
+
 def _number(v):
     if v is None:
         return None
@@ -175,14 +224,19 @@ def run_specs(study: Study, out_dir, workers: int = 1, scheduler=None, runner: O
             bar.set_postfix(ok=res.n_ok + res.n_skipped, failed=res.n_failed)
 
         jobs = [(asdict_spec(s), str(out / "runs" / s.run_id)) for s in pending]
+        # a batch is B design points advanced together in one set of fields (one job);
+        # a custom runner runs points one by one
+        tasks = ([(execute_batch, [spec for spec, _ in chunk], [d for _, d in chunk])
+                  for chunk in _batched(jobs, int(batch))] if batch and batch > 1 and runner is None else
+                 [(execute_run, spec, d, runner) for spec, d in jobs])
         try:
             if scheduler is not None:
-                _run_dask(scheduler, jobs, runner, commit, batch)
+                _run_dask(scheduler, tasks, commit)
             elif workers <= 1:
-                for spec, d in jobs:
-                    commit(execute_run(spec, d, runner))
+                for fn, *args in tasks:
+                    _commit_all(commit, fn(*args))
             else:
-                _run_pool(workers, jobs, runner, commit, batch)
+                _run_pool(workers, tasks, commit)
         finally:
             bar.close()
         return res
@@ -197,30 +251,45 @@ def asdict_spec(s: RunSpec) -> dict:
     return d
 
 
-def _run_pool(workers: int, jobs, runner, commit, batch):
-    window = max(1, int(batch) if batch else 2 * workers)
+def _commit_all(commit, result):
+    for res in (result if isinstance(result, list) else [result]):
+        commit(res)
+
+
+def _task_ids(task) -> List[str]:
+    fn, first = task[0], task[1]
+    return [spec["run_id"] for spec in first] if fn is execute_batch else [first["run_id"]]
+
+
+def _lost(task, err) -> List[dict]:
+    """Results for the points of a task whose worker died (e.g. out of memory)."""
+    return [{"run_id": rid, "summary": None, "error": _one_line(err)} for rid in _task_ids(task)]
+
+
+def _run_pool(workers: int, tasks, commit):
+    window = 2 * workers
     ctx = multiprocessing.get_context("spawn")
     ex = cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx)
-    it = iter(jobs)
+    it = iter(tasks)
     live = {}
     try:
         def top_up():
             while len(live) < window:
                 try:
-                    spec, d = next(it)
+                    task = next(it)
                 except StopIteration:
                     return
-                live[ex.submit(execute_run, spec, d, runner)] = spec
+                live[ex.submit(*task)] = task
         top_up()
         while live:
             finished, _ = cf.wait(list(live), return_when=cf.FIRST_COMPLETED)
             for fut in finished:
-                spec = live.pop(fut)
+                task = live.pop(fut)
                 try:
                     result = fut.result()
-                except Exception as err:  # the worker process died (e.g. out of memory)
-                    result = {"run_id": spec["run_id"], "summary": None, "error": _one_line(err)}
-                commit(result)
+                except Exception as err:
+                    result = _lost(task, err)
+                _commit_all(commit, result)
             top_up()
     except BaseException:
         ex.shutdown(wait=False, cancel_futures=True)
@@ -228,7 +297,7 @@ def _run_pool(workers: int, jobs, runner, commit, batch):
     ex.shutdown(wait=True)
 
 
-def _run_dask(scheduler, jobs, runner, commit, batch):
+def _run_dask(scheduler, tasks, commit):
     try:
         from distributed import Client, as_completed
     except ImportError:
@@ -239,32 +308,18 @@ def _run_dask(scheduler, jobs, runner, commit, batch):
     except OSError as err:
         raise DataError(f"cannot reach the Dask scheduler at {scheduler}: {err}; start it with "
                         f"'dask scheduler' and give its tcp://HOST:PORT") from None
-    window = int(batch) if batch else len(jobs)
-    it = iter(jobs)
+    futs = {}
     try:
-        futs = {}
-
-        def submit_next():
-            try:
-                spec, d = next(it)
-            except StopIteration:
-                return None
-            f = client.submit(execute_run, spec, d, runner, pure=False, key=f"tdem-run-{spec['run_id']}-{time.time_ns()}")
-            futs[f] = spec
-            return f
-
-        first = [f for f in (submit_next() for _ in range(max(1, window))) if f is not None]
-        ac = as_completed(first)
-        for fut in ac:
-            spec = futs.pop(fut)
+        for task in tasks:
+            key = f"tdem-run-{_task_ids(task)[0]}-{time.time_ns()}"
+            futs[client.submit(*task, pure=False, key=key)] = task
+        for fut in as_completed(list(futs)):
+            task = futs.pop(fut)
             try:
                 result = fut.result()
             except Exception as err:
-                result = {"run_id": spec["run_id"], "summary": None, "error": _one_line(err)}
-            commit(result)
-            nf = submit_next()
-            if nf is not None:
-                ac.add(nf)
+                result = _lost(task, err)
+            _commit_all(commit, result)
     except BaseException:
         for f in list(futs):
             f.cancel()

@@ -11,13 +11,19 @@ import taichi as ti
 from tdem.engine.bond import (MODE_INTACT, MODE_SEPARATION, MODE_SHEAR, MODE_TENSILE, bond_stresses,
                               bond_update)
 from tdem.engine.contact import hertz_mindlin, rolling_torque
+from tdem.engine.neighbours import pair_end
 
 
 @ti.func
-def compute_forces(s: ti.template(), dt_hist: float, dt_kick: float):
+def compute_forces(s: ti.template(), step_share: float):
+    """Forces of every active replica; its history advances by step_share x its dt (0 at set-up)."""
     # (1) contact pairs, once per pair at its owner i
     for i in range(s.N):
-        for k in range(s.own_off[i], ti.min(s.own_off[i] + s.own_cnt[i], s.P)):
+        r = s.rep[i]
+        if s.active[r] == 0:
+            continue
+        dt_hist = s.dt[r] * step_share
+        for k in range(s.own_off[i], ti.min(s.own_off[i] + s.own_cnt[i], pair_end(s, r))):
             j = s.pair_j[k]
             d = s.x[j] - s.x[i]
             dist = d.norm()
@@ -29,12 +35,12 @@ def compute_forces(s: ti.template(), dt_hist: float, dt_kick: float):
                 mj = s.mat[j]
                 r_star = s.r[i] * s.r[j] / (s.r[i] + s.r[j])
                 m_star = s.m[i] * s.m[j] / (s.m[i] + s.m[j])
-                f_i, h, fn = hertz_mindlin(n, delta, v_rel, s.hist[k], s.e_star[mi, mj], s.g_star[mi, mj],
-                                           r_star, m_star, s.beta[mi, mj], s.mu_s[mi, mj], dt_hist)
+                f_i, h, fn = hertz_mindlin(n, delta, v_rel, s.hist[k], s.e_star[r, mi, mj], s.g_star[r, mi, mj],
+                                           r_star, m_star, s.beta[r, mi, mj], s.mu_s[r, mi, mj], dt_hist)
                 s.hist[k] = h
                 s.pair_f[k] = f_i
-                s.pair_ti[k] = (s.r[i] * n).cross(f_i) + rolling_torque(s.mu_r[mi, mj], fn, s.r[i], s.w[i])
-                s.pair_tj[k] = (-s.r[j] * n).cross(-f_i) + rolling_torque(s.mu_r[mi, mj], fn, s.r[j], s.w[j])
+                s.pair_ti[k] = (s.r[i] * n).cross(f_i) + rolling_torque(s.mu_r[r, mi, mj], fn, s.r[i], s.w[i])
+                s.pair_tj[k] = (-s.r[j] * n).cross(-f_i) + rolling_torque(s.mu_r[r, mi, mj], fn, s.r[j], s.w[j])
             else:
                 s.hist[k] = ti.Vector([0.0, 0.0, 0.0])
                 s.pair_f[k] = ti.Vector([0.0, 0.0, 0.0])
@@ -43,9 +49,11 @@ def compute_forces(s: ti.template(), dt_hist: float, dt_kick: float):
 
     # (2) parallel bonds
     for b in range(s.n_bonds[None]):
-        if s.b_state[b] == MODE_INTACT:
+        if s.b_state[b] == MODE_INTACT and s.active[s.rep[s.b_i[b]]] == 1:
             i = s.b_i[b]
             j = s.b_j[b]
+            r = s.rep[i]
+            dt_hist = s.dt[r] * step_share
             d = s.x[j] - s.x[i]
             dist = d.norm()
             n = d / dist
@@ -71,11 +79,11 @@ def compute_forces(s: ti.template(), dt_hist: float, dt_kick: float):
                 mode = MODE_TENSILE
             elif tau > s.b_tauc[b]:
                 mode = MODE_SHEAR
-            elif s.break_on_separation[None] == 1 and dist > s.b_sep[b]:
+            elif s.break_on_separation[r] == 1 and dist > s.b_sep[b]:
                 mode = MODE_SEPARATION
             if mode != MODE_INTACT:
                 s.b_state[b] = mode
-                s.b_time[b] = s.time[None]
+                s.b_time[b] = s.time[r]
                 s.b_f[b] = ti.Vector([0.0, 0.0, 0.0])
                 s.b_ti[b] = ti.Vector([0.0, 0.0, 0.0])
                 s.b_tj[b] = ti.Vector([0.0, 0.0, 0.0])
@@ -96,12 +104,18 @@ def compute_forces(s: ti.template(), dt_hist: float, dt_kick: float):
 
     # (3) gather per particle, walls, body forces, second half-kick
     for i in range(s.N):
-        f = s.m[i] * s.gravity[None] + s.f_ext[i]
+        r = s.rep[i]
+        if s.active[r] == 0:
+            continue
+        dt_hist = s.dt[r] * step_share
+        dt_kick = 0.5 * s.dt[r] * step_share
+        end = pair_end(s, r)
+        f = s.m[i] * s.gravity[r] + s.f_ext[i]
         t = ti.Vector([0.0, 0.0, 0.0])
-        for k in range(s.own_off[i], ti.min(s.own_off[i] + s.own_cnt[i], s.P)):
+        for k in range(s.own_off[i], ti.min(s.own_off[i] + s.own_cnt[i], end)):
             f += s.pair_f[k]
             t += s.pair_ti[k]
-        for q in range(s.dn_off[i], ti.min(s.dn_off[i + 1], s.P)):
+        for q in range(s.dn_off[i], ti.min(s.dn_off[i] + s.dn_cnt[i], end)):
             k = s.dn_pair[q]
             f -= s.pair_f[k]
             t += s.pair_tj[k]
@@ -115,27 +129,28 @@ def compute_forces(s: ti.template(), dt_hist: float, dt_kick: float):
                 f -= s.b_f[b]
                 t += s.b_tj[b]
         for wi in range(s.n_walls):
+            g = r * s.W + wi
             # n points from the particle into the wall
-            n = -s.wn[wi]
-            gap = (s.x[i] - s.wp[wi]).dot(s.wn[wi])
+            n = -s.wn[g]
+            gap = (s.x[i] - s.wp[g]).dot(s.wn[g])
             delta = s.r[i] - gap
             fw = ti.Vector([0.0, 0.0, 0.0])
             if delta > 0.0:
                 mi = s.mat[i]
-                mw = s.wmat[wi]
-                v_rel = s.wv[wi] - s.v[i] - s.w[i].cross(s.r[i] * n)
-                fw, h, fn = hertz_mindlin(n, delta, v_rel, s.hw[i, wi], s.e_star[mi, mw], s.g_star[mi, mw],
-                                          s.r[i], s.m[i], s.beta[mi, mw], s.mu_s[mi, mw], dt_hist)
+                mw = s.wmat[g]
+                v_rel = s.wv[g] - s.v[i] - s.w[i].cross(s.r[i] * n)
+                fw, h, fn = hertz_mindlin(n, delta, v_rel, s.hw[i, wi], s.e_star[r, mi, mw], s.g_star[r, mi, mw],
+                                          s.r[i], s.m[i], s.beta[r, mi, mw], s.mu_s[r, mi, mw], dt_hist)
                 s.hw[i, wi] = h
-                t += (s.r[i] * n).cross(fw) + rolling_torque(s.mu_r[mi, mw], fn, s.r[i], s.w[i])
-                if s.w_touched[wi] == 0:
-                    s.w_touch_point[wi] = s.wp[wi]
-                    s.w_touched[wi] = 1
+                t += (s.r[i] * n).cross(fw) + rolling_torque(s.mu_r[r, mi, mw], fn, s.r[i], s.w[i])
+                if s.w_touched[g] == 0:
+                    s.w_touch_point[g] = s.wp[g]
+                    s.w_touched[g] = 1
             else:
                 s.hw[i, wi] = ti.Vector([0.0, 0.0, 0.0])
             s.fw[i, wi] = fw
             f += fw
-        alpha = s.local_damping[None]
+        alpha = s.local_damping[r]
         if alpha > 0.0:
             # PFC local damping: removes a share of the force that does work, no effect at rest
             for c in ti.static(range(3)):

@@ -10,9 +10,11 @@ covers every smaller partner.
 All orders are fixed (buckets and reverse tables are sorted), so a rebuild
 gives the same tables whatever the thread count.
 
-The phases are ``ti.func``s whose loops run ``N * flag_rebuild`` times: the
+The phases are ``ti.func``s whose loops run ``N * any_rebuild`` times: the
 step kernel calls them every step and they do nothing unless a particle has
 moved more than half the skin, so no host round trip decides a rebuild.
+Each replica of an ensemble has its own flag, buckets and pair segment and
+rebuilds only when one of its own particles asks, exactly as it would alone.
 """
 import taichi as ti
 
@@ -47,107 +49,143 @@ def rebuild_neighbours(s: ti.template()):
     bin_particles(s)
     count_pairs(s)
     fill_pairs(s)
-    if s.flag_rebuild[None] == 1:
-        s.n_rebuilds[None] += 1
-    s.flag_rebuild[None] = 0
+    for r in range(s.R):
+        if s.flag_rebuild[r] == 1:
+            s.n_rebuilds[r] += 1
+        s.flag_rebuild[r] = 0
+    s.any_rebuild[None] = 0
+
+
+@ti.func
+def bucket(s: ti.template(), r: ti.i32, c) -> ti.i32:
+    return r * s.H + cell_hash(c, s.H - 1)
 
 
 @ti.func
 def bin_particles(s: ti.template()):
-    for h in range(s.H * s.flag_rebuild[None]):
-        s.cell_count[h] = 0
-        s.cell_fill[h] = 0
-    for i in range(s.N * s.flag_rebuild[None]):
-        c = ti.floor((s.x[i] - s.origin[None]) / s.cell_size[None]).cast(ti.i32)
-        s.cell_of[i] = c
-        ti.atomic_add(s.cell_count[cell_hash(c, s.H - 1)], 1)
-        s.x_ref[i] = s.x[i]
+    for h in range(s.R * s.H * s.any_rebuild[None]):
+        if s.flag_rebuild[h // s.H] == 1:
+            s.cell_count[h] = 0
+            s.cell_fill[h] = 0
+    for i in range(s.N * s.any_rebuild[None]):
+        r = s.rep[i]
+        if s.flag_rebuild[r] == 1:
+            c = ti.floor((s.x[i] - s.origin[r]) / s.cell_size[r]).cast(ti.i32)
+            s.cell_of[i] = c
+            ti.atomic_add(s.cell_count[bucket(s, r, c)], 1)
+            s.x_ref[i] = s.x[i]
+    # a replica's buckets index its own particles' slots p_lo:p_hi of cell_items
     ti.loop_config(serialize=True)
-    for h in range(s.H * s.flag_rebuild[None]):
-        if h == 0:
-            s.cell_start[0] = 0
-        s.cell_start[h + 1] = s.cell_start[h] + s.cell_count[h]
-    for i in range(s.N * s.flag_rebuild[None]):
-        h = cell_hash(s.cell_of[i], s.H - 1)
-        slot = ti.atomic_add(s.cell_fill[h], 1)
-        s.cell_items[s.cell_start[h] + slot] = i
+    for h in range(s.R * s.H * s.any_rebuild[None]):
+        r = h // s.H
+        if s.flag_rebuild[r] == 1:
+            if h % s.H == 0:
+                s.cell_start[h] = s.p_lo[r]
+            s.cell_start[h + 1] = s.cell_start[h] + s.cell_count[h]
+    for i in range(s.N * s.any_rebuild[None]):
+        r = s.rep[i]
+        if s.flag_rebuild[r] == 1:
+            h = bucket(s, r, s.cell_of[i])
+            slot = ti.atomic_add(s.cell_fill[h], 1)
+            s.cell_items[s.cell_start[h] + slot] = i
     # fixed order inside each bucket
-    for h in range(s.H * s.flag_rebuild[None]):
-        sort_segment(s.cell_items, s.cell_start[h], s.cell_start[h + 1])
+    for h in range(s.R * s.H * s.any_rebuild[None]):
+        if s.flag_rebuild[h // s.H] == 1:
+            sort_segment(s.cell_items, s.cell_start[h], s.cell_start[h + 1])
 
 
 @ti.func
 def save_old_pairs(s: ti.template()):
-    for i in range(s.N * s.flag_rebuild[None]):
-        s.old_cnt[i] = s.own_cnt[i]
-        s.old_off[i] = s.own_off[i]
-    for k in range(s.n_pairs[None] * s.flag_rebuild[None]):
-        s.old_j[k] = s.pair_j[k]
-        s.old_hist[k] = s.hist[k]
+    for i in range(s.N * s.any_rebuild[None]):
+        if s.flag_rebuild[s.rep[i]] == 1:
+            s.old_cnt[i] = s.own_cnt[i]
+            s.old_off[i] = s.own_off[i]
+            for k in range(s.own_off[i], s.own_off[i] + s.own_cnt[i]):
+                s.old_j[k] = s.pair_j[k]
+                s.old_hist[k] = s.hist[k]
 
 
 @ti.func
 def count_pairs(s: ti.template()):
-    for i in range(s.N * s.flag_rebuild[None]):
-        s.dn_cnt[i] = 0
-        s.dn_fill[i] = 0
-    for i in range(s.N * s.flag_rebuild[None]):
-        ci = s.cell_of[i]
-        nc = s.reach[i]
-        cnt = 0
-        for dx in range(-nc, nc + 1):
-            for dy in range(-nc, nc + 1):
-                for dz in range(-nc, nc + 1):
-                    c = ci + ti.Vector([dx, dy, dz])
-                    h = cell_hash(c, s.H - 1)
-                    for q in range(s.cell_start[h], s.cell_start[h + 1]):
-                        j = s.cell_items[q]
-                        if j != i and all(s.cell_of[j] == c) and owns(s, i, j):
-                            cut = s.r[i] + s.r[j] + s.skin[None]
-                            if (s.x[j] - s.x[i]).norm_sqr() < cut * cut:
-                                cnt += 1
-                                ti.atomic_add(s.dn_cnt[j], 1)
-        s.own_cnt[i] = cnt
+    for i in range(s.N * s.any_rebuild[None]):
+        if s.flag_rebuild[s.rep[i]] == 1:
+            s.dn_cnt[i] = 0
+            s.dn_fill[i] = 0
+    for i in range(s.N * s.any_rebuild[None]):
+        r = s.rep[i]
+        if s.flag_rebuild[r] == 1:
+            ci = s.cell_of[i]
+            nc = s.reach[i]
+            cnt = 0
+            for dx in range(-nc, nc + 1):
+                for dy in range(-nc, nc + 1):
+                    for dz in range(-nc, nc + 1):
+                        c = ci + ti.Vector([dx, dy, dz])
+                        h = bucket(s, r, c)
+                        for q in range(s.cell_start[h], s.cell_start[h + 1]):
+                            j = s.cell_items[q]
+                            if j != i and all(s.cell_of[j] == c) and owns(s, i, j):
+                                cut = s.r[i] + s.r[j] + s.skin[r]
+                                if (s.x[j] - s.x[i]).norm_sqr() < cut * cut:
+                                    cnt += 1
+                                    ti.atomic_add(s.dn_cnt[j], 1)
+            s.own_cnt[i] = cnt
+    # offsets inside each replica's segment, which starts at q_lo
     ti.loop_config(serialize=True)
-    for i in range(s.N * s.flag_rebuild[None]):
-        if i == 0:
-            s.own_off[0] = 0
-            s.dn_off[0] = 0
-        s.own_off[i + 1] = s.own_off[i] + s.own_cnt[i]
-        s.dn_off[i + 1] = s.dn_off[i] + s.dn_cnt[i]
-    if s.flag_rebuild[None] == 1:
-        s.n_pairs[None] = ti.min(s.own_off[s.N], s.P)
-        if s.own_off[s.N] > s.P:
-            # the host raises after the step; until then keep the old tables
-            s.overflow[None] = s.own_off[s.N]
-            s.flag_rebuild[None] = 0
+    for i in range(s.N * s.any_rebuild[None]):
+        r = s.rep[i]
+        if s.flag_rebuild[r] == 1:
+            if i == s.p_lo[r]:
+                s.run_pairs[r] = s.q_lo[r]
+                s.run_dn[r] = s.q_lo[r]
+            s.own_off[i] = s.run_pairs[r]
+            s.run_pairs[r] += s.own_cnt[i]
+            s.dn_off[i] = s.run_dn[r]
+            s.run_dn[r] += s.dn_cnt[i]
+    for r in range(s.R * s.any_rebuild[None]):
+        if s.flag_rebuild[r] == 1:
+            need = s.run_pairs[r] - s.q_lo[r]
+            s.n_pairs[r] = ti.min(need, s.q_cap[r])
+            if need > s.q_cap[r]:
+                # the host aborts this replica after the step; its tables are not filled
+                s.overflow[r] = need
+                s.flag_rebuild[r] = 0
 
 
 @ti.func
 def fill_pairs(s: ti.template()):
-    for i in range(s.N * s.flag_rebuild[None]):
-        ci = s.cell_of[i]
-        nc = s.reach[i]
-        k = s.own_off[i]
-        for dx in range(-nc, nc + 1):
-            for dy in range(-nc, nc + 1):
-                for dz in range(-nc, nc + 1):
-                    c = ci + ti.Vector([dx, dy, dz])
-                    h = cell_hash(c, s.H - 1)
-                    for q in range(s.cell_start[h], s.cell_start[h + 1]):
-                        j = s.cell_items[q]
-                        if j != i and all(s.cell_of[j] == c) and owns(s, i, j):
-                            cut = s.r[i] + s.r[j] + s.skin[None]
-                            if (s.x[j] - s.x[i]).norm_sqr() < cut * cut:
-                                s.pair_j[k] = j
-                                # carry the tangential history of a pair that persists
-                                hist = ti.Vector([0.0, 0.0, 0.0])
-                                for m in range(s.old_off[i], s.old_off[i] + s.old_cnt[i]):
-                                    if s.old_j[m] == j:
-                                        hist = s.old_hist[m]
-                                s.hist[k] = hist
-                                slot = ti.atomic_add(s.dn_fill[j], 1)
-                                s.dn_pair[s.dn_off[j] + slot] = k
-                                k += 1
-    for j in range(s.N * s.flag_rebuild[None]):
-        sort_segment(s.dn_pair, s.dn_off[j], s.dn_off[j + 1])
+    for i in range(s.N * s.any_rebuild[None]):
+        r = s.rep[i]
+        if s.flag_rebuild[r] == 1:
+            ci = s.cell_of[i]
+            nc = s.reach[i]
+            k = s.own_off[i]
+            for dx in range(-nc, nc + 1):
+                for dy in range(-nc, nc + 1):
+                    for dz in range(-nc, nc + 1):
+                        c = ci + ti.Vector([dx, dy, dz])
+                        h = bucket(s, r, c)
+                        for q in range(s.cell_start[h], s.cell_start[h + 1]):
+                            j = s.cell_items[q]
+                            if j != i and all(s.cell_of[j] == c) and owns(s, i, j):
+                                cut = s.r[i] + s.r[j] + s.skin[r]
+                                if (s.x[j] - s.x[i]).norm_sqr() < cut * cut:
+                                    s.pair_j[k] = j
+                                    # carry the tangential history of a pair that persists
+                                    hist = ti.Vector([0.0, 0.0, 0.0])
+                                    for m in range(s.old_off[i], s.old_off[i] + s.old_cnt[i]):
+                                        if s.old_j[m] == j:
+                                            hist = s.old_hist[m]
+                                    s.hist[k] = hist
+                                    slot = ti.atomic_add(s.dn_fill[j], 1)
+                                    s.dn_pair[s.dn_off[j] + slot] = k
+                                    k += 1
+    for j in range(s.N * s.any_rebuild[None]):
+        if s.flag_rebuild[s.rep[j]] == 1:
+            sort_segment(s.dn_pair, s.dn_off[j], s.dn_off[j] + s.dn_cnt[j])
+
+
+@ti.func
+def pair_end(s: ti.template(), r: ti.i32) -> ti.i32:
+    """End of replica r's pair segment: no loop reads or writes past it, even after an overflow."""
+    return s.q_lo[r] + s.q_cap[r]

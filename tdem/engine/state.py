@@ -1,7 +1,16 @@
-"""Taichi fields of one simulation (structure of arrays).
+"""Taichi fields of R independent replicas of a scene (structure of arrays).
 
-Sizes are fixed at construction: particles N, walls W, materials K, pair
-capacity P (owned contact candidates), bond capacity B. Contact candidates
+A single run is R = 1. For a batched ensemble (``tdem doe run --batch``) the
+replicas' particles are concatenated: replica r owns particles
+``p_lo[r]:p_hi[r]``, the pair-table segment ``q_lo[r]:q_lo[r] + q_cap[r]``,
+the hash buckets ``r*H:(r+1)*H`` and the walls ``r*W:(r+1)*W``; bonds join
+particles of one replica. Everything that differs between runs of a sweep is
+per replica (time step, clock, material tables, walls, damping, rebuild
+flag), so a replica evolves exactly as it would alone.
+
+Sizes are fixed at construction: replicas R, particles N (all replicas),
+walls W per replica, materials K, pair capacity P (owned contact candidates,
+all replicas), bond capacity B (all replicas), hash buckets H per replica. Contact candidates
 are stored once per pair, at the pair's *owner* (the larger sphere, ties to
 the lower index), in a CSR table ``own_off/pair_j``; every particle also has a
 reverse table ``dn_off/dn_pair`` of the pairs it belongs to but does not own,
@@ -14,10 +23,24 @@ vec3 = ti.types.vector(3, float)
 
 @ti.data_oriented
 class State:
-    def __init__(self, n_particles: int, n_walls: int, n_materials: int, pair_capacity: int,
-                 bond_capacity: int, hash_size: int):
+    def __init__(self, n_replicas: int, n_particles: int, n_walls: int, n_materials: int, pair_capacity: int,
+                 bond_capacity: int, hash_size: int, compensated_drift: bool = False):
+        R = n_replicas
+        # f32: per-step displacements of a quasi-static test are a few ulps of an absolute
+        # position, so the drift of particles and walls is Kahan-compensated (docs/benchmarks.md)
+        self.compensated_drift = bool(compensated_drift)
         N, W, K, P, B, H = n_particles, max(n_walls, 1), n_materials, pair_capacity, max(bond_capacity, 1), hash_size
-        self.N, self.W, self.n_walls, self.K, self.P, self.B, self.H = N, W, n_walls, K, P, B, H
+        self.R, self.N, self.W, self.n_walls, self.K, self.P, self.B, self.H = R, N, W, n_walls, K, P, B, H
+
+        # replicas: index ranges and everything that may differ between runs
+        self.rep = ti.field(ti.i32, N)                 # replica of each particle
+        self.p_lo = ti.field(ti.i32, R)
+        self.p_hi = ti.field(ti.i32, R)
+        self.q_lo = ti.field(ti.i32, R)                # first slot of the replica's pair segment
+        self.q_cap = ti.field(ti.i32, R)
+        self.active = ti.field(ti.i32, R)              # 0: finished or aborted, frozen
+        self.dt = ti.field(float, R)
+        self.time = ti.field(float, R)
 
         # particles
         self.x = ti.Vector.field(3, float, N)
@@ -32,30 +55,32 @@ class State:
         self.mat = ti.field(ti.i32, N)
         self.kinematic = ti.field(ti.i32, N)   # 1: velocity prescribed, forces ignored
         self.x_ref = ti.Vector.field(3, float, N)  # positions at the last neighbour build
+        self.x_c = ti.Vector.field(3, float, N)    # rounding carried by the compensated drift
 
-        # material-pair tables
-        self.e_star = ti.field(float, (K, K))
-        self.g_star = ti.field(float, (K, K))
-        self.beta = ti.field(float, (K, K))
-        self.mu_s = ti.field(float, (K, K))
-        self.mu_r = ti.field(float, (K, K))
+        # material-pair tables, per replica
+        self.e_star = ti.field(float, (R, K, K))
+        self.g_star = ti.field(float, (R, K, K))
+        self.beta = ti.field(float, (R, K, K))
+        self.mu_s = ti.field(float, (R, K, K))
+        self.mu_r = ti.field(float, (R, K, K))
 
-        # walls (infinite planes with prescribed velocity)
-        self.wp = ti.Vector.field(3, float, W)
-        self.wn = ti.Vector.field(3, float, W)
-        self.wv = ti.Vector.field(3, float, W)
-        self.wmat = ti.field(ti.i32, W)
-        self.w_touched = ti.field(ti.i32, W)
-        self.w_touch_point = ti.Vector.field(3, float, W)
-        self.fw = ti.Vector.field(3, float, (N, W))    # force on particle i from wall w
+        # walls (infinite planes with prescribed velocity): wall w of replica r is r * W + w
+        self.wp = ti.Vector.field(3, float, R * W)
+        self.wn = ti.Vector.field(3, float, R * W)
+        self.wv = ti.Vector.field(3, float, R * W)
+        self.wp_c = ti.Vector.field(3, float, R * W)   # rounding carried by the compensated drift
+        self.wmat = ti.field(ti.i32, R * W)
+        self.w_touched = ti.field(ti.i32, R * W)
+        self.w_touch_point = ti.Vector.field(3, float, R * W)
+        self.fw = ti.Vector.field(3, float, (N, W))    # force on particle i from its replica's wall w
         self.hw = ti.Vector.field(3, float, (N, W))    # tangential history against each wall
 
         # cell hash
         self.cell_of = ti.Vector.field(3, ti.i32, N)
         self.reach = ti.field(ti.i32, N)               # cells searched in each direction
-        self.cell_count = ti.field(ti.i32, H)
-        self.cell_start = ti.field(ti.i32, H + 1)
-        self.cell_fill = ti.field(ti.i32, H)
+        self.cell_count = ti.field(ti.i32, R * H)
+        self.cell_start = ti.field(ti.i32, R * H + 1)
+        self.cell_fill = ti.field(ti.i32, R * H)
         self.cell_items = ti.field(ti.i32, N)
 
         # owned pairs (CSR) and their state
@@ -104,15 +129,17 @@ class State:
         self.bond_off = ti.field(ti.i32, N + 1)
         self.bond_ref = ti.field(ti.i32, 2 * B)        # 2 * bond + side (0: particle is i)
 
-        # scalars
-        self.flag_rebuild = ti.field(ti.i32, ())
-        self.overflow = ti.field(ti.i32, ())          # pairs needed when the table overflowed
-        self.n_rebuilds = ti.field(ti.i32, ())
-        self.n_pairs = ti.field(ti.i32, ())
-        self.gravity = ti.Vector.field(3, float, ())
-        self.cell_size = ti.field(float, ())
-        self.origin = ti.Vector.field(3, float, ())
-        self.skin = ti.field(float, ())
-        self.local_damping = ti.field(float, ())
-        self.break_on_separation = ti.field(ti.i32, ())
-        self.time = ti.field(float, ())
+        # per replica: neighbour search, counters, body forces, options
+        self.flag_rebuild = ti.field(ti.i32, R)
+        self.any_rebuild = ti.field(ti.i32, ())        # some replica rebuilds this step
+        self.overflow = ti.field(ti.i32, R)            # pairs needed when the segment overflowed
+        self.n_rebuilds = ti.field(ti.i32, R)
+        self.n_pairs = ti.field(ti.i32, R)
+        self.run_pairs = ti.field(ti.i32, R)           # running offsets of the serial prefix sums
+        self.run_dn = ti.field(ti.i32, R)
+        self.gravity = ti.Vector.field(3, float, R)
+        self.cell_size = ti.field(float, R)
+        self.origin = ti.Vector.field(3, float, R)
+        self.skin = ti.field(float, R)
+        self.local_damping = ti.field(float, R)
+        self.break_on_separation = ti.field(ti.i32, R)

@@ -1,0 +1,189 @@
+"""`Engine`: one set of Taichi fields holding one or more replicas, and their stepping.
+
+A single run is an Engine of one replica; a batched ensemble puts B prepared
+replicas (:class:`tdem.engine.setup.ReplicaSetup`) side by side. Every
+replica keeps its own index range, pair segment, hash buckets, walls, time
+step and clock (see :mod:`tdem.engine.state`), so its numbers are the same as
+in a run of its own: the CPU runs are bitwise identical (tests/test_ensemble.py).
+
+Host reads go through :meth:`Engine.read`, which copies a whole field once
+per step count and lets every replica slice that copy.
+"""
+from __future__ import annotations
+
+from typing import List, Sequence
+
+import numpy as np
+
+from tdem.engine.runtime import ensure_runtime
+from tdem.engine.setup import ReplicaSetup, bond_parameters
+from tdem.errors import SceneError, SimulationAborted
+
+
+class Engine:
+    def __init__(self, setups: Sequence[ReplicaSetup]):
+        from tdem.engine.state import State
+        from tdem.engine.stepper import initialise
+
+        self.setups: List[ReplicaSetup] = list(setups)
+        first = self.setups[0].scene
+        cfg = first.simulation
+        for st in self.setups[1:]:
+            c = st.scene.simulation
+            if (c.backend, c.precision) != (cfg.backend, cfg.precision):
+                raise SceneError(f"{st.scene.source_path or 'scene'}: replicas of one batch must share the backend "
+                                 f"and precision ({cfg.backend}/{cfg.precision}); run this one separately")
+            if st.n_walls != self.setups[0].n_walls or len(st.scene.materials) != len(first.materials):
+                raise SceneError(f"{st.scene.source_path or 'scene'}: replicas of one batch need the same number "
+                                 "of walls and materials; run this one separately")
+        self.arch = ensure_runtime(cfg.backend, cfg.precision, cfg.threads)
+        self.fdtype = np.float64 if cfg.precision == "f64" else np.float32
+        self.R = len(self.setups)
+        n = np.array([st.n_particles for st in self.setups])
+        q = np.array([st.pair_capacity for st in self.setups])
+        self.p_lo = np.concatenate([[0], np.cumsum(n)[:-1]]).astype(np.int64)
+        self.p_hi = self.p_lo + n
+        self.q_lo = np.concatenate([[0], np.cumsum(q)[:-1]]).astype(np.int64)
+        self.b_lo = np.zeros(self.R, np.int64)    # set when bonds are uploaded
+        self.b_hi = np.zeros(self.R, np.int64)
+        self.n_walls = self.setups[0].n_walls
+        self.s = s = State(self.R, int(n.sum()), self.n_walls, len(first.materials), int(q.sum()),
+                           sum(st.bond_capacity for st in self.setups),
+                           max(st.hash_size for st in self.setups), compensated_drift=cfg.precision == "f32")
+        self.version = 0
+        self._cache = {}
+        self._upload(n, q)
+        if all(st.bond_pairs is not None for st in self.setups):
+            self.upload_bonds([st.bond_pairs for st in self.setups])
+        self.serial = self.arch in ("x64", "arm64") and s.N < cfg.serial_below_particles
+        initialise(s)
+
+    # ------------------------------------------------------------------ set-up
+    def _upload(self, n, q):
+        s, f = self.s, self.fdtype
+        cat = np.concatenate
+        sets = self.setups
+        asm = [st.assembly for st in sets]
+        s.rep.from_numpy(np.repeat(np.arange(self.R), n).astype(np.int32))
+        s.p_lo.from_numpy(self.p_lo.astype(np.int32))
+        s.p_hi.from_numpy(self.p_hi.astype(np.int32))
+        s.q_lo.from_numpy(self.q_lo.astype(np.int32))
+        s.q_cap.from_numpy(q.astype(np.int32))
+        s.active.from_numpy(np.ones(self.R, np.int32))
+        s.dt.from_numpy(np.array([st.dt_s for st in sets], f))
+        s.x.from_numpy(cat([a.position for a in asm]).astype(f))
+        s.v.from_numpy(cat([a.velocity for a in asm]).astype(f))
+        s.w.from_numpy(cat([a.angular_velocity for a in asm]).astype(f))
+        s.r.from_numpy(cat([a.radius for a in asm]).astype(f))
+        s.m.from_numpy(cat([st.mass_kg for st in sets]).astype(f))
+        s.inertia.from_numpy(cat([st.inertia_kg_m2 for st in sets]).astype(f))
+        s.mat.from_numpy(cat([a.material for a in asm]).astype(np.int32))
+        s.reach.from_numpy(cat([st.reach for st in sets]).astype(np.int32))
+        for name in ("e_star", "g_star", "beta", "mu_s", "mu_r"):
+            getattr(s, name).from_numpy(np.stack([st.material_tables[name] for st in sets]).astype(f))
+        s.gravity.from_numpy(np.array([st.scene.simulation.gravity_m_per_s2 for st in sets], f).reshape(self.R, 3))
+        s.local_damping.from_numpy(np.array([st.scene.simulation.local_damping for st in sets], f))
+        s.skin.from_numpy(np.array([st.skin_m for st in sets], f))
+        s.cell_size.from_numpy(np.array([st.cell_size_m for st in sets], f))
+        s.origin.from_numpy(np.array([st.origin_m for st in sets], f).reshape(self.R, 3))
+        s.break_on_separation.from_numpy(np.array(
+            [int(bool(st.scene.bond and st.scene.bond.break_on_separation)) for st in sets], np.int32))
+        W = s.W
+        wp = np.zeros((self.R * W, 3))
+        wn = np.zeros((self.R * W, 3))
+        wv = np.zeros((self.R * W, 3))
+        wmat = np.zeros(self.R * W, np.int32)
+        for r, st in enumerate(sets):
+            for k, w in enumerate(st.scene.walls):
+                wp[r * W + k], wn[r * W + k], wv[r * W + k] = w.point_m, w.normal, w.velocity_m_per_s
+                wmat[r * W + k] = st.scene.material_index(w.material)
+        s.wp.from_numpy(wp.astype(f))
+        s.wn.from_numpy(wn.astype(f))
+        s.wv.from_numpy(wv.astype(f))
+        s.wmat.from_numpy(wmat)
+        s.n_bonds[None] = 0
+
+    def upload_bonds(self, pairs_per_replica: Sequence[np.ndarray]):
+        """Form the bonds of every replica (pairs in each replica's own particle numbering)."""
+        s, f = self.s, self.fdtype
+        counts = np.array([len(p) for p in pairs_per_replica], np.int64)
+        m = int(counts.sum())
+        if m > s.B:
+            raise SimulationAborted(f"{m} bonds formed but only {s.B} were reserved; report this as a bug")
+        pos = self.read("x").astype(float)
+        glob = [np.asarray(p, np.int64).reshape(-1, 2) + self.p_lo[r] for r, p in enumerate(pairs_per_replica)]
+        pairs = np.concatenate(glob) if m else np.zeros((0, 2), np.int64)
+        params = [bond_parameters(st.scene, st.assembly, np.asarray(p, np.int64).reshape(-1, 2))
+                  for st, p in zip(self.setups, pairs_per_replica)]
+
+        def column(key):
+            return np.concatenate([p[key] for p in params]) if m else np.zeros(0)
+
+        def padded(arr, dtype):
+            out = np.zeros((s.B,) + arr.shape[1:], dtype)
+            out[:m] = arr
+            return out
+
+        i, j = pairs[:, 0].astype(np.int32), pairs[:, 1].astype(np.int32)
+        d = pos[j] - pos[i]
+        normal = d / np.linalg.norm(d, axis=1, keepdims=True)
+        s.b_i.from_numpy(padded(i, np.int32))
+        s.b_j.from_numpy(padded(j, np.int32))
+        s.b_rb.from_numpy(padded(column("disk_radius_m"), f))
+        s.b_kn.from_numpy(padded(column("normal_stiffness_per_area_N_per_m3"), f))
+        s.b_kt.from_numpy(padded(column("shear_stiffness_per_area_N_per_m3"), f))
+        s.b_sigc.from_numpy(padded(column("critical_normal_stress_Pa"), f))
+        s.b_tauc.from_numpy(padded(column("critical_shear_stress_Pa"), f))
+        s.b_damp.from_numpy(padded(column("damping_ratio"), f))
+        s.b_sep.from_numpy(padded(column("separation_distance_m"), f))
+        s.b_len0.from_numpy(padded(np.linalg.norm(d, axis=1), f))
+        s.b_n.from_numpy(padded(normal, f))
+        s.b_state.from_numpy(np.zeros(s.B, np.int32))
+        s.b_time.from_numpy(np.full(s.B, np.nan, f))
+        # per-particle reverse index: the bond's side is 0 for i, 1 for j
+        ends = np.concatenate([i, j])
+        refs = np.concatenate([2 * np.arange(m), 2 * np.arange(m) + 1]).astype(np.int32)
+        order = np.lexsort((refs, ends))
+        off = np.zeros(s.N + 1, np.int32)
+        np.cumsum(np.bincount(ends, minlength=s.N), out=off[1:])
+        s.bond_off.from_numpy(off)
+        bond_ref = np.zeros(2 * s.B, np.int32)
+        bond_ref[: 2 * m] = refs[order]
+        s.bond_ref.from_numpy(bond_ref)
+        s.n_bonds[None] = m
+        self.b_lo = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+        self.b_hi = self.b_lo + counts
+        self.touch()
+
+    # ------------------------------------------------------------------ stepping
+    def advance(self, n: int):
+        """n steps of every active replica."""
+        from tdem.engine.stepper import step_parallel, steps_serial
+
+        if self.serial:
+            steps_serial(self.s, int(n))
+        else:
+            for _ in range(int(n)):
+                step_parallel(self.s)
+        self.touch()
+
+    def set_active(self, r: int, active: bool):
+        self.s.active[r] = int(bool(active))
+
+    def overflow(self, r: int) -> int:
+        return int(self.s.overflow[r]) if self.R > 1 else int(self.s.overflow[0])
+
+    # ------------------------------------------------------------------ reading
+    def touch(self):
+        """Something changed on the device: cached copies are stale."""
+        self.version += 1
+        self._cache.clear()
+
+    def read(self, name: str) -> np.ndarray:
+        """A field as a numpy array, copied from the device once per change (read-only: do not modify)."""
+        arr = self._cache.get(name)
+        if arr is None:
+            arr = getattr(self.s, name).to_numpy()
+            arr.flags.writeable = False
+            self._cache[name] = arr
+        return arr
