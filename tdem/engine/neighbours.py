@@ -74,14 +74,14 @@ def bin_particles(s: ti.template()):
             s.cell_of[i] = c
             ti.atomic_add(s.cell_count[bucket(s, r, c)], 1)
             s.x_ref[i] = s.x[i]
-    # a replica's buckets index its own particles' slots p_lo:p_hi of cell_items
-    ti.loop_config(serialize=True)
-    for h in range(s.R * s.H * s.any_rebuild[None]):
-        r = h // s.H
+    # a replica's buckets index its own particles' slots p_lo:p_hi of cell_items; one serial
+    # prefix sum per replica, the replicas in parallel
+    for r in range(s.R * s.any_rebuild[None]):
         if s.flag_rebuild[r] == 1:
-            if h % s.H == 0:
-                s.cell_start[h] = s.p_lo[r]
-            s.cell_start[h + 1] = s.cell_start[h] + s.cell_count[h]
+            first = r * s.H
+            s.cell_start[first] = s.p_lo[r]
+            for h in range(first, first + s.H):
+                s.cell_start[h + 1] = s.cell_start[h] + s.cell_count[h]
     for i in range(s.N * s.any_rebuild[None]):
         r = s.rep[i]
         if s.flag_rebuild[r] == 1:
@@ -130,21 +130,17 @@ def count_pairs(s: ti.template()):
                                     cnt += 1
                                     ti.atomic_add(s.dn_cnt[j], 1)
             s.own_cnt[i] = cnt
-    # offsets inside each replica's segment, which starts at q_lo
-    ti.loop_config(serialize=True)
-    for i in range(s.N * s.any_rebuild[None]):
-        r = s.rep[i]
-        if s.flag_rebuild[r] == 1:
-            if i == s.p_lo[r]:
-                s.run_pairs[r] = s.q_lo[r]
-                s.run_dn[r] = s.q_lo[r]
-            s.own_off[i] = s.run_pairs[r]
-            s.run_pairs[r] += s.own_cnt[i]
-            s.dn_off[i] = s.run_dn[r]
-            s.run_dn[r] += s.dn_cnt[i]
+    # offsets inside each replica's segment, which starts at q_lo: serial per replica
     for r in range(s.R * s.any_rebuild[None]):
         if s.flag_rebuild[r] == 1:
-            need = s.run_pairs[r] - s.q_lo[r]
+            run = s.q_lo[r]
+            run_dn = s.q_lo[r]
+            for i in range(s.p_lo[r], s.p_hi[r]):
+                s.own_off[i] = run
+                run += s.own_cnt[i]
+                s.dn_off[i] = run_dn
+                run_dn += s.dn_cnt[i]
+            need = run - s.q_lo[r]
             s.n_pairs[r] = ti.min(need, s.q_cap[r])
             if need > s.q_cap[r]:
                 # the host aborts this replica after the step; its tables are not filled

@@ -135,8 +135,6 @@ class State:
         self.overflow = ti.field(ti.i32, R)            # pairs needed when the segment overflowed
         self.n_rebuilds = ti.field(ti.i32, R)
         self.n_pairs = ti.field(ti.i32, R)
-        self.run_pairs = ti.field(ti.i32, R)           # running offsets of the serial prefix sums
-        self.run_dn = ti.field(ti.i32, R)
         self.gravity = ti.Vector.field(3, float, R)
         self.cell_size = ti.field(float, R)
         self.origin = ti.Vector.field(3, float, R)
