@@ -1,15 +1,15 @@
 """tdem loop: planted-effect recovery on synthetic specimens made by tdem itself.
 
 One session fixture simulates, once and in one parallel batch, the loop's
-surrogate design on the mini scene (3 packing seeds at the centre, 2 levels
-of the base stiffness, one level per in-specimen candidate) and four
-"measured" packings (seeds 11-14, never used by the model) with and without
-two planted in-specimen effects. Each test then builds specimens from those
-curves with diameter scatter (sd 0.2 mm) and load-cell noise (sd 0.01 N,
-about 1 % of the peak), plants at most one effect the loop is not told
-about, and checks that the loop names it, recovers its parameter within the
-stated tolerance and cuts the error - and adds nothing when nothing was
-planted.
+surrogate design on the mini scene (3 packing seeds at the centre; 2 levels
+of the base stiffness and one level per in-specimen candidate, each with
+the first 2 seeds) and six "measured" packings (seeds 11-16, never used by
+the model) with and without two planted in-specimen effects: 33 runs. Each
+test then builds specimens from those curves with diameter scatter (sd
+0.2 mm) and load-cell noise (sd 0.01 N, about 1 % of the peak), plants at
+most one effect the loop is not told about, and checks that the loop names
+it, recovers its parameter within the stated tolerance and cuts the error -
+and adds nothing when nothing was planted.
 """
 from __future__ import annotations
 
@@ -29,8 +29,12 @@ from tdem.loop.simcache import SimCache
 from tdem.loop.surrogate import build_surrogate
 
 SCENE = "scenes/orss_mini.toml"
-STOP = "walls.1.stop_displacement=3.5 mm"
-MEASURED_SEEDS = (11, 12, 13, 14)
+# Long enough that every measured rupture and its 15 % fall, shifted by a planted chain effect,
+# lie inside the compared window (0.84 x 6 = 5.04 mm): the loop refuses a shorter one.
+STOP = "walls.1.stop_displacement=6 mm"
+# six packings: five fit, one held out. Packing scatter is large (deformation at rupture sd
+# ~0.5 mm between seeds), so four specimens cannot separate softening effects reliably.
+MEASURED_SEEDS = (11, 12, 13, 14, 15, 16)
 CANDIDATES = ["frame_compliance", "seating_toe", "diameter_scaling", "cortex_stiffness",
               "cortex_strength", "bond_damping", "strength_scatter"]
 LEVELS = {"bond.cortex_stiffness_factor": (4.0,), "bond.cortex_strength_factor": (2.0,),
@@ -41,7 +45,7 @@ PLANTED_SPECIMEN = {"none": [], "cortex_stiffness": ["bond.cortex_stiffness_fact
 
 def _config(cache_dir, **kw):
     return lp.LoopConfig(SCENE, [lp.parse_free("bond.normal_stiffness_per_area=4.0e7:5.2e7")],
-                         candidates=CANDIDATES, levels=LEVELS, seeds=(1, 2, 3), holdout=1,
+                         candidates=CANDIDATES, levels=LEVELS, seeds=(1, 2, 3), level_seeds=2, holdout=1,
                          cache_dir=str(cache_dir), base_overrides=(STOP,), workers=2, **kw)
 
 
@@ -114,6 +118,41 @@ def test_surrogate_interpolates_between_levels_without_extrapolating():
     assert np.allclose(sur.predict({"k": 2.0}), sur.predict({"k": 1.0}))   # clipped to the design range
 
 
+def test_surrogate_averages_paired_differences_over_level_seeds():
+    from tdem.loop.surrogate import design_overrides
+
+    grid = np.linspace(0.1, 1.0, 10)
+    rows = [("k", 0.0, (1.0,), lambda v: [f"k={v}"])]
+    sets = design_overrides(["base"], (1, 2), rows, level_seeds=2)
+    assert sets == [["base", "simulation.seed=1"], ["base", "simulation.seed=2"],
+                    ["base", "simulation.seed=1", "k=1.0"], ["base", "simulation.seed=2", "k=1.0"]]
+    # seed 1 reacts to k = 1 by +1 x grid, seed 2 by +3 x grid: the response is their mean, +2 x grid
+    curves = [(grid, grid), (grid, 1.2 * grid), (grid, 2.0 * grid), (grid, 4.2 * grid)]
+    sur = build_surrogate(grid, curves, 2, rows, level_seeds=2)
+    assert np.allclose(sur.predict({"k": 1.0}), 1.1 * grid + 2.0 * grid)
+    # one curve per seed: each seed's centre plus the same mean response
+    assert np.allclose(sur.predict_runs({"k": 0.5}), [2.0 * grid, 2.2 * grid])
+
+
+def test_rupture_window_needs_the_fall_not_only_the_peak():
+    from tdem.errors import DataError
+
+    geo = cat.SceneGeometry(15.0, (0.0, 0.0, 7.5), 1, (0.0, 0.0, 15.02), 0.0)
+    cfg = _config("unused")
+    d = np.arange(0.0, 6.0, 0.01)
+    # peak 1 N at 3.9 mm, 50 % fall by 4.0 mm: inside a 5 mm stroke's window (0.84 x 5 = 4.2 mm)
+    sharp = np.where(d <= 3.9, d / 3.9, np.maximum(0.5, 1.0 - 5.0 * (d - 3.9)))
+    # peak 1 N at 3.0 mm, then a slow decline that reaches the 15 % fall only at 4.5 mm
+    slow = np.where(d <= 3.0, d / 3.0, 1.0 - 0.1 * (d - 3.0))
+    curves = [(d, sharp), (d, slow)]
+    sc = [lp.scalars(*c) for c in curves]
+    assert sc[0]["rupture_displacement_mm"] == pytest.approx(3.9) and sc[1]["rupture_found"]
+    lp._check_rupture_in_range(curves[:1], sc[:1], 4.2, 5.0, cfg, geo)
+    with pytest.raises(DataError, match="falls by 15 % only at 4.5 mm.*at least 5.5 mm"):
+        lp._check_rupture_in_range(curves, sc, 4.2, 5.0, cfg, geo)
+    lp._check_rupture_in_range(curves, sc, 0.84 * 6.0, 6.0, cfg, geo)
+
+
 def test_recorded_curve_never_moves_back():
     # specimen snaps from 1 N to 0.2 N at s = 1 mm; a 1 N/mm frame in series
     s = np.array([0.0, 0.5, 1.0, 1.01, 1.5])
@@ -155,19 +194,27 @@ def test_no_planted_effect_adds_nothing(sims):
     assert k == pytest.approx(4.61e7, rel=0.1)
 
 
-@pytest.mark.xfail(reason="known failure, issue 6 open: on packings from the current builder (stalk-2) this recovery misses its tolerance (seating toe: fit-set rupture error 0.111 N vs 0.071 N before; frame compliance: 0.634 vs 0.5 mm/N +- 25 %). The tests were tuned on packings a stale cache served.", strict=False)
 def test_planted_seating_toe(sims):
-    chain = [(fx.SeatingToe(), {"d_toe_mm": 0.6})]
+    d_toe = 0.6
+    chain = [(fx.SeatingToe(), {"d_toe_mm": d_toe})]
     rep = _loop(sims, _specimens(sims, chain=chain)).report
     assert rep["effect"] == "seating_toe"
-    assert rep["parameters"]["d_toe_mm"]["value"] == pytest.approx(0.6, rel=0.2)   # stated tolerance 20 %
+    assert rep["parameters"]["d_toe_mm"]["value"] == pytest.approx(d_toe, rel=0.2)   # stated tolerance 20 %
     _assert_error_cut(rep)
-    # the toe moves the deformation at rupture by d_toe / 2 and not the rupture force
-    r = rep["residual"]["scalars_fit"]["rupture_displacement_mm"]
-    assert r["residual"] > 0
+    # The toe moves the deformation at rupture by d_toe / 2. On its own the sign of the residual
+    # says little: the packings' deformation at rupture scatters by ~0.5 mm. So compare with the
+    # same specimens (packings, diameters, noise) without the toe: the specimens' scatter cancels.
+    clean = _loop(sims, _specimens(sims)).report
+    r_toe = rep["residual"]["scalars_fit"]["rupture_displacement_mm"]
+    r_clean = clean["residual"]["scalars_fit"]["rupture_displacement_mm"]
+    # the measured side moves by exactly d_toe / 2 (the records are sampled every 0.01 mm)
+    assert r_toe["measured"] - r_clean["measured"] == pytest.approx(d_toe / 2, abs=0.02)
+    # and the base fit, which softens the model towards the toe, does not absorb that shift: the
+    # residual (measured - base model) grows. Not by exactly d_toe / 2: the model's deformation
+    # at rupture moves with the refitted stiffness (the seeds' first falls jump between peaks).
+    assert r_toe["residual"] - r_clean["residual"] > 0
 
 
-@pytest.mark.xfail(reason="known failure, issue 6 open: on packings from the current builder (stalk-2) this recovery misses its tolerance (seating toe: fit-set rupture error 0.111 N vs 0.071 N before; frame compliance: 0.634 vs 0.5 mm/N +- 25 %). The tests were tuned on packings a stale cache served.", strict=False)
 def test_planted_frame_compliance(sims):
     chain = [(fx.FrameCompliance(), {"k_frame_N_per_mm": 2.0})]       # 0.5 mm/N
     rep = _loop(sims, _specimens(sims, chain=chain)).report
@@ -201,7 +248,7 @@ def test_cli_writes_report_plots_and_a_loadable_scene(sims, tmp_path):
     argv = ["loop", "--scene", SCENE, "--measured", *files, "--out", str(out), "--set", STOP,
             "--free", "bond.normal_stiffness_per_area=4.0e7:5.2e7",
             "--effects", "seating_toe,frame_compliance,cortex_stiffness",
-            "--levels", "bond.cortex_stiffness_factor=4", "--seeds", "1,2,3",
+            "--levels", "bond.cortex_stiffness_factor=4", "--seeds", "1,2,3", "--level-seeds", "2",
             "--cache", str(sims), "--verify-runs", "0"]
     assert main(argv) == 0
     rep = json.loads((out / "loop_report.json").read_text())

@@ -254,7 +254,13 @@ def _register_loop(subparsers) -> None:
     p.add_argument("--levels", action="append", default=[], metavar="KEY=V1,V2",
                    help="surrogate design levels of an in-specimen scene key (repeatable)")
     p.add_argument("--seeds", metavar="S1,S2,...", help="packing seeds at the surrogate centre (default 1,2,3)")
+    p.add_argument("--level-seeds", type=int, metavar="N",
+                   help="run every surrogate design level with the first N seeds and average the paired "
+                        "differences (default 2, or fewer when there are fewer --seeds)")
     p.add_argument("--holdout", type=int, metavar="N", help="hold out the last N specimens (default 1)")
+    p.add_argument("--no-cross-validate", action="store_true",
+                   help="judge candidates on the held-out specimens' chi2 instead of the leave-one-out "
+                        "cross-validated chi2")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="set_",
                    help="override applied to every simulation (like tdem run --set)")
     p.add_argument("--frame", metavar="FILE", help="frame-stiffness run subtracted from every curve")
@@ -270,7 +276,7 @@ def _register_loop(subparsers) -> None:
     p.set_defaults(func=run_loop_cli)
 
 
-_LOOP_KEYS = {"free", "effects", "levels", "seeds", "holdout", "set", "workers", "verify_runs", "alpha",
+_LOOP_KEYS = {"free", "effects", "levels", "seeds", "level_seeds", "cross_validate", "holdout", "set", "workers", "verify_runs", "alpha",
               "n_bins", "n_grid"}
 
 
@@ -347,6 +353,11 @@ def run_loop_cli(args) -> int:
             raise DataError(f"--seeds {args.seeds!r}: expected integers, e.g. 1,2,3") from None
     if len(seeds) < 2:
         raise DataError("--seeds: give at least two packing seeds (their spread is the model's scatter)")
+    level_seeds = (args.level_seeds if args.level_seeds is not None
+                   else int(conf.get("level_seeds", min(2, len(seeds)))))
+    if not 1 <= level_seeds <= len(seeds):
+        raise DataError(f"--level-seeds {level_seeds}: must lie between 1 and the number of --seeds "
+                        f"({len(seeds)})")
     files = list(args.measured or [])
     summary_files = [f for f in files if Path(f).suffix.lower() in (".toml", ".json")]
     if summary_files and (len(summary_files) != len(files) or len(files) > 1 or has_stats):
@@ -364,6 +375,8 @@ def run_loop_cli(args) -> int:
     out = Path(args.out)
     cfg = lp.LoopConfig(
         scene_path=args.scene, free=free, candidates=effects, levels=levels, seeds=tuple(seeds),
+        level_seeds=level_seeds,
+        cross_validate=not args.no_cross_validate and bool(conf.get("cross_validate", True)),
         holdout=args.holdout if args.holdout is not None else int(conf.get("holdout", 1)),
         alpha=args.alpha if args.alpha is not None else float(conf.get("alpha", 0.05)),
         workers=args.workers if args.workers else int(conf.get("workers", 2)),

@@ -24,10 +24,15 @@ the largest mean force. chi^2 = sum of squared standardised residuals. A
 candidate with k extra parameters is scored by AIC = chi^2 + 2 (k_base + k).
 Its improvement is significant when the likelihood-ratio p-value
 P(chi^2_k > chi^2_base - chi^2_cand) is below alpha / (number of candidates)
-(Bonferroni), its AIC is lower than the base model's, and, when specimens
-are held out, the held-out chi^2 drops too. Among significant candidates the
-lowest AIC wins; candidates within 2 AIC units of it count as equally
-supported and the held-out chi^2 decides between them.
+(Bonferroni), its AIC is lower than the base model's, and its
+leave-one-out cross-validated chi^2 (every specimen, held-out ones included,
+left out of the fit once and scored; needs three specimens) is lower than
+the base model's; with cross-validation off, the held-out specimens' chi^2
+must drop instead. Among significant candidates the lowest AIC wins;
+candidates within 2 AIC units of it count as equally supported and the
+cross-validated (or held-out) chi^2 decides between them. The final fits
+use the fitting specimens only, so the held-out errors are out of sample
+for the parameters (not for the choice of effect).
 """
 from __future__ import annotations
 
@@ -63,6 +68,7 @@ class LoopConfig:
     candidates: Optional[List[str]] = None          # None: every fitted candidate
     levels: Dict[str, Tuple[float, ...]] = field(default_factory=dict)   # design levels per scene key
     seeds: Tuple[int, ...] = (1, 2, 3)
+    level_seeds: int = 2                            # seeds (the first N) run at each design level
     holdout: int = 1                                # last N specimens are held out
     n_grid: int = 60
     n_bins: int = 12
@@ -71,6 +77,7 @@ class LoopConfig:
     cache_dir: Optional[str] = None
     base_overrides: Tuple[str, ...] = ()
     verify_runs: int = 0                            # simulations of the fitted models (seeds[:N])
+    cross_validate: bool = True                     # leave-one-out gate (needs >= 3 specimens)
 
 
 def parse_free(text: str) -> cat.FreeParam:
@@ -225,19 +232,49 @@ class Model:
     def params(self) -> List[cat.FreeParam]:
         return list(self.base) + (list(self.candidate.params) if self.candidate else [])
 
-    def predict(self, values: Mapping[str, float]) -> np.ndarray:
-        grid = self.surrogate.grid_mm
+    def _chain(self, values: Mapping[str, float]):
+        c = self.candidate
+        if c is not None and c.kind == cat.KIND_CHAIN:
+            return c.chain({p.name: values[p.name] for p in c.params})
+        return []
+
+    def _specimen_values(self, values: Mapping[str, float]) -> Dict[str, float]:
         spec = {p.name: values[p.name] for p in self.base}
         c = self.candidate
         if c is not None and c.kind == cat.KIND_SPECIMEN:
             spec.update({p.name: values[p.name] for p in c.params})
-        f = self.surrogate.predict(spec)
-        if c is not None and c.kind == cat.KIND_CHAIN:
-            chain = c.chain({p.name: values[p.name] for p in c.params})
-            if chain:
-                d, f2 = recorded(*apply_chain(grid, f, chain))
-                f = curve_on_grid(d, f2, grid)
-        return f
+        return spec
+
+    def _mapped(self, f: np.ndarray, chain) -> Tuple[np.ndarray, np.ndarray]:
+        grid = self.surrogate.grid_mm
+        if not chain:
+            return grid, f
+        d, f2 = recorded(*apply_chain(grid, f, chain))
+        keep = d <= grid[-1] + 1e-9
+        return d[keep], f2[keep]
+
+    def predict_samples(self, values: Mapping[str, float]) -> Tuple[np.ndarray, np.ndarray]:
+        """The mean model curve as (displacement mm, force N) samples within the grid's range:
+        the grid, or with a measuring-chain candidate the grid samples mapped through the chain."""
+        return self._mapped(self.surrogate.predict(self._specimen_values(values)), self._chain(values))
+
+    def predict_runs(self, values: Mapping[str, float]) -> List[Tuple[np.ndarray, np.ndarray]]:
+        """One model curve per packing seed, as samples (see :meth:`predict_samples`).
+
+        The model's scalars (rupture force and deformation, ...) are the
+        means of these curves' scalars, as the measured ones are the means
+        of the specimens' scalars: a mean curve smears the seeds' peaks, and
+        whether it shows a 15 % fall, and where, can jump with a small change
+        of a parameter. The chain maps the samples themselves: interpolating
+        them back onto the grid would cut a peak between two grid points.
+        """
+        chain = self._chain(values)
+        return [self._mapped(f, chain) for f in self.surrogate.predict_runs(self._specimen_values(values))]
+
+    def predict(self, values: Mapping[str, float]) -> np.ndarray:
+        """Force of the mean model curve on the grid (what the fit compares)."""
+        d, f = self.predict_samples(values)
+        return f if d is self.surrogate.grid_mm else curve_on_grid(d, f, self.surrogate.grid_mm)
 
 
 @dataclass
@@ -248,6 +285,7 @@ class Fit:
     n_params: int
     curve: np.ndarray                  # predicted force on the grid
     holdout_chi2: Optional[float] = None
+    runs: Optional[List[Tuple[np.ndarray, np.ndarray]]] = None   # per-seed model curves (scalars)
 
 
 class Objective:
@@ -322,16 +360,42 @@ def fit_model(model: Model, obj: Objective) -> Fit:
     vals = values(u)
     curve = model.predict(vals)
     hold = float(np.sum(obj.residual(curve, holdout=True) ** 2)) if obj.hold_idx else None
-    return Fit(vals, sd, chi2, k, curve, hold)
+    return Fit(vals, sd, chi2, k, curve, hold, model.predict_runs(vals))
+
+
+def cv_chi2(model: Model, data: CurveSet, sur: CurveSurrogate, n_bins: int, idx: Sequence[int]) -> float:
+    """Leave-one-out chi^2: fit on all of ``idx`` but one, score the one left out, sum over all.
+
+    One held-out specimen is a noisy judge of an effect that is small
+    against the packing scatter: a packing whose own reaction to the effect
+    differs from the mean reaction (where its first bonds fail, whether it
+    recovers) makes the true effect look worse on it than no effect. Every
+    specimen held out once averages that away.
+    """
+    total = 0.0
+    for i in idx:
+        obj = Objective(data, [j for j in idx if j != i], [i], sur, n_bins)
+        total += fit_model(model, obj).holdout_chi2
+    return float(total)
 
 
 # --------------------------------------------------------------------------- errors and residuals
 
+def mean_scalars(runs: Sequence[Tuple[np.ndarray, np.ndarray]]) -> Dict[str, Optional[float]]:
+    """Scalars of several curves (packing seeds), averaged as the measured specimens' are."""
+    each = [scalars(d, f) for d, f in runs]
+    out = {q: _mean_sd([x[q] for x in each])[0] for q in SCALARS}
+    out["rupture_found"] = any(x["rupture_found"] for x in each)
+    return out
+
+
 def errors(curve_grid: np.ndarray, data: CurveSet, idx: Sequence[int],
-           measured_scalars: Sequence[dict]) -> Optional[dict]:
+           measured_scalars: Sequence[dict], runs=None) -> Optional[dict]:
+    """Model - measured errors. Model scalars: the mean over ``runs`` (per-seed model curves)
+    where given, else those of ``curve_grid``; the curve NRMSE is that of ``curve_grid``."""
     if not idx:
         return None
-    ps = scalars(data.grid_mm, curve_grid)
+    ps = mean_scalars(runs) if runs else scalars(data.grid_mm, curve_grid)
     out: Dict[str, Optional[float]] = {}
     for key, unit in (("rupture_force", "N"), ("rupture_displacement", "mm")):
         q = f"{key}_{unit}"
@@ -347,9 +411,14 @@ def errors(curve_grid: np.ndarray, data: CurveSet, idx: Sequence[int],
     return out
 
 
-def scalar_residuals(curve_grid, data: CurveSet, idx, measured_scalars, seed_scalars) -> dict:
-    """Measured - simulated scalar parts on the mean, with 1-sd uncertainty."""
-    ps = scalars(data.grid_mm, curve_grid)
+def scalar_residuals(runs, idx, measured_scalars) -> dict:
+    """Measured - simulated scalar parts on the mean, with 1-sd uncertainty.
+
+    ``runs``: the fitted model's per-seed curves; the simulated value is the
+    mean of their scalars and their spread the seed sd.
+    """
+    seed_scalars = [scalars(d, f) for d, f in runs]
+    ps = mean_scalars(runs)
     out = {}
     for q in SCALARS:
         m, sd_m = _mean_sd([measured_scalars[i][q] for i in idx])
@@ -430,7 +499,7 @@ def design(cfg: LoopConfig, cands: Sequence[cat.Candidate]):
                 rows.append((p.name, p.reference, p.levels,
                              (lambda v, c=c, p=p: c.scene_overrides({**{q.name: q.reference for q in c.params},
                                                                     p.name: v}))))
-    return base, rows, design_overrides(common, cfg.seeds, rows)
+    return base, rows, design_overrides(common, cfg.seeds, rows, cfg.level_seeds)
 
 
 def design_runs(cfg: LoopConfig) -> List[List[str]]:
@@ -448,8 +517,51 @@ def simulate_design(cfg: LoopConfig, geo, grid, rupture_displacement_mm: float, 
     t_sim = time.perf_counter()
     sims = cache.simulate(cfg.scene_path, sets)
     sim_seconds = time.perf_counter() - t_sim
-    sur = build_surrogate(grid, [(s.displacement_mm, s.force_N) for s in sims], len(cfg.seeds), rows)
+    sur = build_surrogate(grid, [(s.displacement_mm, s.force_N) for s in sims], len(cfg.seeds), rows,
+                          cfg.level_seeds)
     return cands, base, cache, sur, sim_seconds, len(sets)
+
+
+STROKE_SHARE = 0.84   # share of the model's stroke compared (room for chain effects that shorten it)
+RUPTURE_DROP = 0.15   # the fall that defines a rupture (find_rupture's default)
+
+
+def _fall_displacement(d, f, rupture) -> float:
+    """Where the force first lies RUPTURE_DROP x the peak below the rupture peak."""
+    after = np.nonzero(f[rupture.index:] <= (1.0 - RUPTURE_DROP) * rupture.force_N)[0]
+    return float(d[rupture.index + after[0]]) if after.size else float(d[-1])
+
+
+def _check_rupture_in_range(curves, meas_sc, d_end_mm: float, stop_mm: float, cfg: LoopConfig, geo) -> None:
+    """Refuse a comparison window that the model's stroke cuts before a measured rupture.
+
+    Without the rupture in the window the fit sees only the loading branch,
+    where a stiffer specimen behind a softer machine looks the same as the
+    reverse: stiffness and frame compliance (or toe) trade off and neither
+    is recovered. A rupture is in the window when the peak *and* the fall
+    that makes it a rupture (RUPTURE_DROP x the peak) lie inside it. A
+    rule on the peak alone (say, peak below 90 % of the window) refuses a
+    late peak whose fall the window holds and accepts a peak whose fall it
+    cuts. The fix is a longer stroke, so say which.
+    """
+    if d_end_mm < STROKE_SHARE * stop_mm - 1e-9:
+        return   # the measured curves end first: their own ruptures lie inside them
+    worst = None
+    for (d, f), sc in zip(curves, meas_sc):
+        if not sc["rupture_found"]:
+            continue
+        r = find_rupture(d, f)
+        d_fall = _fall_displacement(d, f, r)
+        if d_fall > d_end_mm + 1e-9 and (worst is None or d_fall > worst[1]):
+            worst = (r.displacement_mm, d_fall)
+    if worst is not None:
+        need = math.ceil(2.0 * worst[1] / STROKE_SHARE) / 2.0
+        raise DataError(
+            f"{cfg.scene_path}: a measured rupture at {worst[0]:.3g} mm falls by "
+            f"{100 * RUPTURE_DROP:.0f} % only at {worst[1]:.3g} mm, but the model's stroke "
+            f"(walls.{geo.loading_wall}.stop_displacement = {stop_mm:.3g} mm) lets the loop compare only up "
+            f"to {d_end_mm:.3g} mm; set walls.{geo.loading_wall}.stop_displacement to at least {need:g} mm "
+            f"(--set) so the fit sees the rupture")
 
 
 def run_loop(cfg: LoopConfig, specimens, log=print) -> LoopResult:
@@ -467,7 +579,8 @@ def run_loop(cfg: LoopConfig, specimens, log=print) -> LoopResult:
     if not any(s["rupture_found"] for s in meas_sc):
         raise DataError("no measured specimen shows a rupture (a fall of 15 % after a peak); "
                         "the loop needs curves that go past rupture")
-    d_end = min(min(float(d.max()) for d, _ in curves), 0.84 * stop_mm)
+    d_end = min(min(float(d.max()) for d, _ in curves), STROKE_SHARE * stop_mm)
+    _check_rupture_in_range(curves, meas_sc, d_end, stop_mm, cfg, geo)
     grid = np.linspace(d_end / cfg.n_grid, d_end, cfg.n_grid)
     data = CurveSet(names, curves, grid, np.array([cell_means(d, f, grid) for d, f in curves]))
     n = len(specimens)
@@ -477,7 +590,6 @@ def run_loop(cfg: LoopConfig, specimens, log=print) -> LoopResult:
     d_r = float(np.mean([s["rupture_displacement_mm"] for s in meas_sc
                          if s["rupture_displacement_mm"] is not None]))
     cands, base, cache, sur, sim_seconds, n_design_runs = simulate_design(cfg, geo, grid, d_r, f_r, log)
-    seed_sc = [scalars(grid, c) for c in sur.centre_runs]
 
     obj = Objective(data, fit_idx, hold_idx, sur, cfg.n_bins)
     base_model = Model(sur, base)
@@ -490,6 +602,9 @@ def run_loop(cfg: LoopConfig, specimens, log=print) -> LoopResult:
     results = []
     fits: Dict[str, Fit] = {}
     m_tests = max(1, len(cands))
+    every = list(range(n))
+    use_cv = cfg.cross_validate and n >= 3
+    cv_base = None
     for c in cands:
         fit = fit_model(Model(sur, base, c), obj)
         fits[c.name] = fit
@@ -497,11 +612,22 @@ def run_loop(cfg: LoopConfig, specimens, log=print) -> LoopResult:
         gain = base_fit.chi2 - fit.chi2
         p = float(stats.chi2.sf(max(gain, 0.0), k))
         aic = fit.chi2 + 2 * (k_base + k)
-        hold_ok = fit.holdout_chi2 is None or fit.holdout_chi2 < base_fit.holdout_chi2
+        cv = None
+        if use_cv:
+            # only where the other two tests pass: each costs n fits
+            if p < cfg.alpha / m_tests and aic < aic_base:
+                if cv_base is None:
+                    cv_base = cv_chi2(base_model, data, sur, cfg.n_bins, every)
+                cv = cv_chi2(Model(sur, base, c), data, sur, cfg.n_bins, every)
+            hold_ok = cv is not None and cv < cv_base
+            hold_why = "cross-validated chi2 not lower"
+        else:
+            hold_ok = fit.holdout_chi2 is None or fit.holdout_chi2 < base_fit.holdout_chi2
+            hold_why = "held-out chi2 not lower"
         sig = p < cfg.alpha / m_tests and aic < aic_base and hold_ok
         why = ("significant" if sig else
                "p >= alpha / m" if p >= cfg.alpha / m_tests else
-               "AIC not lower" if aic >= aic_base else "held-out chi2 not lower")
+               "AIC not lower" if aic >= aic_base else hold_why)
         results.append({
             "name": c.name, "kind": c.kind, "n_params": k,
             "parameters": {q.name: {"value": fit.values[q.name], "sd": fit.sd.get(q.name),
@@ -509,28 +635,32 @@ def run_loop(cfg: LoopConfig, specimens, log=print) -> LoopResult:
                                     "bounds": [q.lower, q.upper]} for q in c.params},
             "base_parameters": {q.name: fit.values[q.name] for q in base},
             "chi2": fit.chi2, "delta_chi2": gain, "aic": aic, "delta_aic": aic_base - aic,
-            "lr_p_value": p, "holdout_chi2": fit.holdout_chi2, "significant": bool(sig), "verdict": why,
+            "lr_p_value": p, "holdout_chi2": fit.holdout_chi2, "cv_chi2": cv,
+            "significant": bool(sig), "verdict": why,
             "adequate": _adequate(fit.chi2, cfg.n_bins, k_base + k)})
         log(f"  {c.name:<20} chi2 {fit.chi2:8.2f}  dAIC {aic_base - aic:+8.2f}  p {p:.2g}"
             + ("" if fit.holdout_chi2 is None else f"  held-out chi2 {fit.holdout_chi2:.2f}")
+            + ("" if cv is None else f"  cross-validated chi2 {cv:.2f} (base {cv_base:.2f})")
             + f"  {why}")
     sig = [r for r in results if r["significant"]]
     winner, tied = None, []
     if sig:
         best = min(sig, key=lambda r: r["aic"])
         # Candidates within 2 AIC units have comparable support (Burnham & Anderson); among
-        # those the held-out specimens decide, and the report names the others.
+        # those the held-out specimens decide (cross-validated where it ran), and the report
+        # names the others.
         tied = [r for r in sig if r["aic"] - best["aic"] < AIC_TIE]
-        if len(tied) > 1 and all(r["holdout_chi2"] is not None for r in tied):
-            best = min(tied, key=lambda r: r["holdout_chi2"])
+        judge = "cv_chi2" if use_cv else "holdout_chi2"
+        if len(tied) > 1 and all(r[judge] is not None for r in tied):
+            best = min(tied, key=lambda r: r[judge])
         winner = next(c for c in cands if c.name == best["name"])
         tied = [r["name"] for r in tied if r["name"] != best["name"]]
     final = fits[winner.name] if winner else None
 
-    before = {"fit": errors(base_fit.curve, data, fit_idx, meas_sc),
-              "holdout": errors(base_fit.curve, data, hold_idx, meas_sc)}
-    after = ({"fit": errors(final.curve, data, fit_idx, meas_sc),
-              "holdout": errors(final.curve, data, hold_idx, meas_sc)} if final else None)
+    before = {"fit": errors(base_fit.curve, data, fit_idx, meas_sc, base_fit.runs),
+              "holdout": errors(base_fit.curve, data, hold_idx, meas_sc, base_fit.runs)}
+    after = ({"fit": errors(final.curve, data, fit_idx, meas_sc, final.runs),
+              "holdout": errors(final.curve, data, hold_idx, meas_sc, final.runs)} if final else None)
     noise = [estimate_noise_sd(f) for _, f in curves]
     report = {
         "scene": str(cfg.scene_path),
@@ -545,10 +675,11 @@ def run_loop(cfg: LoopConfig, specimens, log=print) -> LoopResult:
                                          "unit": p.unit, "bounds": [p.lower, p.upper],
                                          "scene_value": p.reference} for p in base},
                  "chi2": base_fit.chi2, "aic": aic_base, "holdout_chi2": base_fit.holdout_chi2,
+                 "cv_chi2": cv_base,
                  "adequate": _adequate(base_fit.chi2, cfg.n_bins, k_base)},
         "residual": {
-            "scalars_fit": scalar_residuals(base_fit.curve, data, fit_idx, meas_sc, seed_sc),
-            "scalars_holdout": scalar_residuals(base_fit.curve, data, hold_idx, meas_sc, seed_sc)
+            "scalars_fit": scalar_residuals(base_fit.runs, fit_idx, meas_sc),
+            "scalars_holdout": scalar_residuals(base_fit.runs, hold_idx, meas_sc)
             if hold_idx else None,
             "mean_curve_N": (data.on_grid[fit_idx].mean(0) - base_fit.curve).tolist(),
             "per_specimen_rms_N": {names[i]: float(np.sqrt(np.nanmean((data.on_grid[i] - base_fit.curve) ** 2)))
@@ -594,7 +725,7 @@ def _verify(cfg: LoopConfig, res: LoopResult, base, cache: SimCache, log) -> Non
     for label, fit, win in todo:
         ov = list(cfg.base_overrides) + scene_overrides_for(base, fit.values, win)
         sims = cache.simulate(cfg.scene_path, [ov + [f"simulation.seed={s}"] for s in seeds])
-        grids = []
+        grids, runs = [], []
         for s in sims:
             d, f = s.displacement_mm, s.force_N
             if win is not None and win.kind == cat.KIND_CHAIN:
@@ -602,14 +733,15 @@ def _verify(cfg: LoopConfig, res: LoopResult, base, cache: SimCache, log) -> Non
                 if chain:
                     d, f = recorded(*apply_chain(d, f, chain))
             grids.append(curve_on_grid(d, f, res.grid_mm))
+            keep = d <= res.grid_mm[-1] + 1e-9
+            runs.append((d[keep], f[keep]))
         mean = np.nanmean(np.array(grids), axis=0)
         res.verify[label] = grids
+        meas = [res.report["measured_scalars"][n] for n in res.data.names]
         res.report.setdefault("verified", {})[label] = {
             "seeds": seeds,
-            "fit": errors(mean, res.data, res.fit_idx,
-                          [res.report["measured_scalars"][n] for n in res.data.names]),
-            "holdout": errors(mean, res.data, res.hold_idx,
-                              [res.report["measured_scalars"][n] for n in res.data.names]),
+            "fit": errors(mean, res.data, res.fit_idx, meas, runs),
+            "holdout": errors(mean, res.data, res.hold_idx, meas, runs),
         }
         log(f"verified {label} model with {len(seeds)} simulation(s)")
 
@@ -631,7 +763,7 @@ def _grid_search_fit(model: Model, resid, n_per_dim: int = 17) -> Tuple[Dict[str
         return {p.name: float(lo[i] + u[i] * (hi[i] - lo[i])) for i, p in enumerate(params)}
 
     def cost(u):
-        return float(np.sum(resid(model.predict(vals(u))) ** 2))
+        return float(np.sum(resid(model.predict_runs(vals(u))) ** 2))
 
     axes = [np.linspace(0, 1, n_per_dim)] * len(params)
     best_u, best_c = None, math.inf
@@ -689,12 +821,12 @@ def run_summary_loop(cfg: LoopConfig, summary, log=print) -> dict:
         _, sd_s = _mean_sd([x[q] for x in seed_sc])
         sig[q] = math.sqrt(sd ** 2 / n + (sd_s or 0.0) ** 2 / sur.n_seeds)
 
-    def resid(curve):
-        sc = scalars(grid, curve)
+    def resid(runs):
+        sc = mean_scalars(runs)
         return np.array([(sc[q] - targets[q][0]) / sig[q] if sc[q] is not None else 10.0 for q in targets])
 
     def describe_fit(model, values, chi2):
-        sc = scalars(grid, model.predict(values))
+        sc = mean_scalars(model.predict_runs(values))
         return {"predicted": {q: sc[q] for q in targets}, "chi2": chi2}
 
     base_model = Model(sur, base)
@@ -720,7 +852,7 @@ def run_summary_loop(cfg: LoopConfig, summary, log=print) -> dict:
                                        for q in c.params},
                         "base_parameters": {q.name: vals[q.name] for q in base},
                         "chi2": chi2, "delta_chi2": gain, "aic": aic, "delta_aic": aic_base - aic,
-                        "lr_p_value": p, "holdout_chi2": None, "significant": bool(ok),
+                        "lr_p_value": p, "holdout_chi2": None, "cv_chi2": None, "significant": bool(ok),
                         "verdict": "significant" if ok else ("p >= alpha / m" if p >= cfg.alpha / m_tests
                                                              else "AIC not lower" if aic >= aic_base
                                                              else "still misses the statistics"),

@@ -182,17 +182,18 @@ def markdown(rep: dict) -> str:
         for k, p in rep["parameters"].items():
             L.append(f"| {k} | {p['value']:.4g} | {_f(p['sd'])} | {p['unit']} |")
         if rep.get("comparable_candidates"):
-            L += ["", "Within 2 AIC units (comparable support; the held-out specimens decided): "
+            L += ["", "Within 2 AIC units (comparable support; the cross-validated chi2 decided): "
                   + ", ".join(rep["comparable_candidates"]) + "."]
         L += ["", "Base parameters refitted with it: "
               + ", ".join(f"{k} = {v:.4g}" for k, v in rep["refit_base_parameters"].items()), ""]
     else:
         L += ["## Result: no effect added", "",
               "No candidate improved the fit significantly (likelihood-ratio test with Bonferroni "
-              "correction, lower AIC and lower held-out chi2 all required), so the model stays as "
+              "correction, lower AIC and lower cross-validated (or held-out) chi2 all required), so the model stays as "
               "fitted: the residual is within what specimen scatter and packing seeds explain.", ""]
     L += ["## Base fit", "", f"chi2 = {rep['base']['chi2']:.2f} on {rep['n_bins']} bins, AIC = "
-          f"{rep['base']['aic']:.2f}, held-out chi2 = {_f(rep['base']['holdout_chi2'], '.2f')}"
+          f"{rep['base']['aic']:.2f}, held-out chi2 = {_f(rep['base']['holdout_chi2'], '.2f')}, "
+          f"cross-validated chi2 = {_f(rep['base'].get('cv_chi2'), '.2f')}"
           f" ({'within' if rep['base'].get('adequate') else 'beyond'} the 1 % point of chi2 with "
           f"{rep['n_bins']} - k degrees of freedom)", "",
           "| parameter | fitted | sd | bounds | scene value |", "| --- | --- | --- | --- | --- |"]
@@ -209,12 +210,13 @@ def markdown(rep: dict) -> str:
                      f"{r['uncertainty']:.3g} |")
     L += ["", "Uncertainty: specimen sd / sqrt(n) and packing-seed sd / sqrt(n_seeds) in quadrature.", "",
           "## Candidates", "",
-          "| effect | kind | k | chi2 | dAIC | LR p | held-out chi2 | parameters | verdict |",
-          "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+          "| effect | kind | k | chi2 | dAIC | LR p | held-out chi2 | cross-validated chi2 | parameters | verdict |",
+          "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for c in sorted(rep["candidates"], key=lambda c: c["aic"]):
         ps = ", ".join(f"{k} = {p['value']:.4g} +- {_f(p['sd'], '.2g')}" for k, p in c["parameters"].items())
         L.append(f"| {c['name']} | {c['kind']} | {c['n_params']} | {c['chi2']:.2f} | {c['delta_aic']:+.2f} "
-                 f"| {c['lr_p_value']:.2g} | {_f(c['holdout_chi2'], '.2f')} | {ps} | {c['verdict']} |")
+                 f"| {c['lr_p_value']:.2g} | {_f(c['holdout_chi2'], '.2f')} | {_f(c.get('cv_chi2'), '.2f')} "
+                 f"| {ps} | {c['verdict']} |")
     L += ["", f"Significance level {rep['alpha']} / {rep['bonferroni_m']} candidates.", "",
           "## Errors before and after", "",
           "| model, specimens | rupture force error (mean abs) | deformation at rupture error (mean abs) "

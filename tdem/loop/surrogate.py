@@ -8,12 +8,18 @@ surrogate is a *main-effects response surface*:
 * the centre theta_0 (base parameters at the scene's values, every
   candidate effect absent) is run with several packing seeds; their mean
   is the centre curve and their spread the model's seed scatter;
-* each parameter p is run alone at its design levels with the first seed;
-  dF_p(theta_p) is the difference from the first seed's centre curve
-  (common random numbers: the same packing, so the difference is the
-  parameter's and not the packing's), interpolated piecewise-linearly
-  between levels and zero at the reference value. No extrapolation: fits
-  stay within the design range.
+* each parameter p is run alone at its design levels with the first
+  ``level_seeds`` seeds; dF_p(theta_p) is the mean over those seeds of the
+  difference from the same seed's centre curve (common random numbers: the
+  same packing, so a difference is the parameter's and not the packing's),
+  interpolated piecewise-linearly between levels and zero at the reference
+  value. No extrapolation: fits stay within the design range.
+
+Why more than one seed for the levels: a packing's breakage is erratic
+(where the first bonds fail, whether the force recovers), so near and
+after rupture the paired difference of *one* packing is that packing's
+reaction to the parameter, not the mean reaction; its scatter there is of
+the order of the effect. Averaging over n seeds cuts it by sqrt(n).
 
 Interactions between parameters are ignored (first order). The loop checks
 the fitted model afterwards with a real simulation when asked
@@ -73,8 +79,8 @@ class CurveSurrogate:
     def n_seeds(self) -> int:
         return int(self.centre_runs.shape[0])
 
-    def predict(self, values: Mapping[str, float]) -> np.ndarray:
-        f = self.centre.copy()
+    def _delta(self, values: Mapping[str, float]) -> np.ndarray:
+        f = np.zeros(self.grid_mm.size)
         for name, x in values.items():
             r = self.responses.get(name)
             if r is None:
@@ -82,24 +88,39 @@ class CurveSurrogate:
             f += r.delta(x)
         return f
 
+    def predict(self, values: Mapping[str, float]) -> np.ndarray:
+        """The mean curve over the packing seeds at ``values``."""
+        return self.centre + self._delta(values)
+
+    def predict_runs(self, values: Mapping[str, float]) -> np.ndarray:
+        """One curve per packing seed at ``values`` (n_seeds, n_grid): each seed's centre run
+        plus the same mean parameter response. Their mean is :meth:`predict`."""
+        return self.centre_runs + self._delta(values)[None, :]
+
 
 def design_overrides(base_overrides: Sequence[str], seeds: Sequence[int],
-                     params: Sequence[Tuple[str, float, Sequence[float], object]]) -> List[List[str]]:
-    """Override sets of every design run: centre per seed, then each level of each parameter.
+                     params: Sequence[Tuple[str, float, Sequence[float], object]],
+                     level_seeds: int = 1) -> List[List[str]]:
+    """Override sets of every design run: centre per seed, then each level of each parameter
+    with each of the first ``level_seeds`` seeds.
 
     ``params`` rows are (name, reference, levels, to_overrides) where
     ``to_overrides(value) -> list of --set strings``.
     """
+    if not 1 <= level_seeds <= len(seeds):
+        raise ValueError(f"level_seeds must lie in 1..{len(seeds)}, got {level_seeds}")
     base = list(base_overrides)
     sets = [base + [f"simulation.seed={s}"] for s in seeds]
     for name, ref, levels, to_ov in params:
         for v in levels:
-            sets.append(base + [f"simulation.seed={seeds[0]}"] + list(to_ov(v)))
+            for s in seeds[:level_seeds]:
+                sets.append(base + [f"simulation.seed={s}"] + list(to_ov(v)))
     return sets
 
 
 def build_surrogate(grid_mm, curves: Sequence[Tuple[np.ndarray, np.ndarray]], n_seeds: int,
-                    params: Sequence[Tuple[str, float, Sequence[float], object]]) -> CurveSurrogate:
+                    params: Sequence[Tuple[str, float, Sequence[float], object]],
+                    level_seeds: int = 1) -> CurveSurrogate:
     """Assemble from the curves of :func:`design_overrides`, in the same order."""
     grid = np.asarray(grid_mm, float)
     on_grid = [curve_on_grid(d, f, grid) for d, f in curves]
@@ -109,10 +130,13 @@ def build_surrogate(grid_mm, curves: Sequence[Tuple[np.ndarray, np.ndarray]], n_
     centre = np.array(on_grid[:n_seeds])
     sur = CurveSurrogate(grid, centre)
     k = n_seeds
+    m = level_seeds
     for name, ref, levels, _ in params:
         vals = [float(ref)] + [float(v) for v in levels]
-        rows = [np.zeros(grid.size)] + [on_grid[k + j] - centre[0] for j in range(len(levels))]
-        k += len(levels)
+        # paired differences, seed by seed, then their mean
+        rows = [np.zeros(grid.size)] + [np.mean([on_grid[k + m * j + i] - centre[i] for i in range(m)], axis=0)
+                                        for j in range(len(levels))]
+        k += m * len(levels)
         order = np.argsort(vals)
         sur.responses[name] = ParamResponse(name, np.array(vals)[order], np.array(rows)[order], float(ref))
     return sur
