@@ -8,7 +8,7 @@ import os
 import numpy as np
 import pytest
 
-from tdem.scene.schema import (BondConfig, Interaction, Material, ParticleBody, Scene, SimulationConfig,
+from tdem.scene.schema import (Interaction, Material, ParticleBody, Scene, SimulationConfig,
                                Wall)
 
 os.environ.setdefault("TDEM_CACHE_DIR", os.path.join(os.path.dirname(__file__), "..", ".tdem-cache"))

@@ -7,9 +7,7 @@ paper's dominant factor, which sets every bond's area), that the optimiser's
 solution lies in the design region and predicts the target, and that fresh
 packings at that solution land near it.
 """
-import json
 import re
-import shutil
 from pathlib import Path
 
 import pytest

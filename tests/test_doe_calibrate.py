@@ -123,7 +123,7 @@ def test_calibrate_chain_with_analytic_runner(tmp_path):
     # 3. CCD coefficients against the analytic expansion in the CCD's coded units
     cs = res["ccd_study"]
     cR, hR = cs.factor("R").centre, cs.factor("R").half_range
-    cM, hM = cs.factor("M").centre, cs.factor("M").half_range
+    hM = cs.factor("M").half_range
     assert hR == pytest.approx(r_step) and hM == pytest.approx(m_step)
     full = res["surface"].full_model
     coef = dict(zip([()] + [tuple(t) for t in full.terms], full.coefs))

@@ -1,7 +1,6 @@
 """Study files: the shipped ones against the paper's tables, and one-line errors for bad input."""
 from pathlib import Path
 
-import numpy as np
 import pandas as pd
 import pytest
 

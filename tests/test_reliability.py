@@ -2,7 +2,6 @@
 leave outputs marked incomplete, random documents either load or fail cleanly.
 """
 import json
-import os
 import signal
 import subprocess
 import sys

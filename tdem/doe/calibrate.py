@@ -189,7 +189,7 @@ def calibrate(inputs, target: float, out_dir, workers: int = 1, scheduler=None, 
         lines.append(f"| {r.code} | {r.effect:.4g} | {r.t:.3f} | {an.fmt_p(r.p)} |")
     lines += ["", "![Pareto](screening/analysis/pareto.png)", "",
               "## 2. Path of steepest ascent", "", f"Path: {path_note}. {pres_sweep.n_runs} runs.", "",
-              f"| step | " + " | ".join(f"{f.code} ({unit_label(f.unit) or '-'})" for f in path.factors) +
+              "| step | " + " | ".join(f"{f.code} ({unit_label(f.unit) or '-'})" for f in path.factors) +
               f" | {resp} ({u}) | relative error (%) |", "|" + "---|" * (len(path.factors) + 3)]
     for row in path.table.itertuples(index=False):
         vals = list(row)

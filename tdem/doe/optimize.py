@@ -234,7 +234,7 @@ def validate(model: SurfaceModel, actual: np.ndarray, n: int, out_dir, target: f
     vstudy = replace(study, name=f"{study.name}-validation",
                      factors=tuple(replace(f, vary=f.code in model.codes) for f in study.factors))
     specs = validation_specs(vstudy, model, actual, n, first_seed)
-    res = run_specs(vstudy, out_dir, workers=workers, scheduler=scheduler, runner=runner, progress=progress,
+    run_specs(vstudy, out_dir, workers=workers, scheduler=scheduler, runner=runner, progress=progress,
                     specs=specs)
     from tdem.doe.store import RunStore
     store = RunStore(out_dir, [f.code for f in vstudy.varied], vstudy.responses)
@@ -291,7 +291,7 @@ def report_lines(model: SurfaceModel, target: float, sols: List[Solution], at=No
                   f"- model prediction {v.predicted:.4g} {u}: mean - prediction = {v.mean - v.predicted:+.3g} {u}; "
                   f"prediction {'inside' if v.ci95[0] <= v.predicted <= v.ci95[1] else 'outside'} the 95 % CI of the mean"]
         if v.failed:
-            lines.append(f"- failed runs: " + "; ".join(f"{k}: {e}" for k, e in v.failed.items()))
+            lines.append("- failed runs: " + "; ".join(f"{k}: {e}" for k, e in v.failed.items()))
     return lines
 
 

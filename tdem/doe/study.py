@@ -244,7 +244,6 @@ def _si_factor(unit: str) -> Optional[float]:
     if unit in ("", "-", "1"):
         return 1.0
     try:
-        import pint
         ureg = _ureg()
         q = ureg.Quantity(1.0, unit.replace("^", "**")).to_base_units()
         return float(q.magnitude)
