@@ -21,7 +21,7 @@ import multiprocessing
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -89,11 +89,15 @@ def _worker(scene_path: str, out_dir: str, overrides: List[str]) -> Tuple[dict, 
 class SimCache:
     """Folder of finished runs keyed by scene hash; counts what it ran."""
 
-    def __init__(self, folder, workers: int = 1):
+    def __init__(self, folder, workers: int = 1, log: Optional[Callable[[str], None]] = None):
         self.folder = Path(folder)
         self.workers = max(1, int(workers))
         self.runs_done = 0
         self.run_seconds = 0.0
+        # a design of 20-30 coarse runs takes tens of minutes: say when each one ends
+        self.log = log
+        self._batch = (0, 0)       # (finished, to run) in the current simulate() call
+        self._labels: Dict[str, str] = {}
 
     def _entry(self, key: str) -> Path:
         return self.folder / key
@@ -119,6 +123,10 @@ class SimCache:
         if todo:
             self.folder.mkdir(parents=True, exist_ok=True)
             jobs = list(todo.items())
+            self._batch = (0, len(jobs))
+            self._labels = {k: " ".join(o) or "scene as written" for k, o in jobs}
+            if self.log:
+                self.log(f"  {len(jobs)} simulation(s) to run, {len(keys) - len(jobs)} from the cache {self.folder}")
             if self.workers == 1 or len(jobs) == 1:
                 for k, o in jobs:  # in this process: one ti.init for all of them
                     self._finish(k, *_worker(scene_path, str(self._entry(k)), o))
@@ -140,6 +148,10 @@ class SimCache:
     def _finish(self, key: str, summary: dict, seconds: float) -> None:
         self.runs_done += 1
         self.run_seconds += seconds
+        done, total = self._batch[0] + 1, self._batch[1]
+        self._batch = (done, total)
+        if self.log:
+            self.log(f"  simulation {done}/{total} finished in {seconds:.0f} s: {self._labels.get(key, key)}")
         if not summary.get("complete"):
             raise DataError(f"simulation {key} did not complete ({summary.get('error')}); "
                             f"see {self._entry(key)}")
