@@ -158,8 +158,10 @@ def build_catalogue(geo: SceneGeometry, rupture_displacement_mm: float,
         Candidate(
             "elliptical_section", KIND_SPECIMEN,
             "elliptical cross-section of equal area: loaded axis D sqrt(r), the other D / sqrt(r)",
-            "r > 1 (taller than wide): the cortex arch is steeper, stiffer start and earlier, "
-            "higher rupture; r < 1 the reverse",
+            "r < 1 (loaded across the short axis, flatter crowns under the platens): stiffer "
+            "loading branch and higher rupture force; r > 1 (taller than wide): softer, earlier "
+            "and lower rupture (coarse scene, r = 0.85 / 1.15: +23 % / -14 % force at 1 mm, "
+            "rupture 8.0 / 5.2 N against 6.1 N)",
             (FreeParam("section_aspect", "-", 0.85, 1.15, 1.0, (0.85, 1.15),
                        "loaded axis / transverse axis"),),
             overrides=_ellipse_overrides(geo)),
