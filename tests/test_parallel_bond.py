@@ -20,9 +20,9 @@ GAP = 1.0e-3 * R          # no Hertz contact between the pair
 SOFT = material("stalk", 1000.0, 0.3, 1.0e7)
 
 
-def bond(kn=1.0e9, kt=2.0e9, sigc=1e30, tauc=1e30, rb=0.8e-3, sep=False):
+def bond(kn=1.0e9, kt=2.0e9, sigc=1e30, tauc=1e30, rb=0.8e-3, sep=False, sep_factor=None):
     return BondConfig(kn, kt, sigc, tauc, disk_radius_m=rb, contact_radius_factor=1.1,
-                      break_on_separation=sep)
+                      break_on_separation=sep, separation_factor=sep_factor)
 
 
 def pair_sim(cfg, dt=1e-7):
@@ -180,13 +180,15 @@ def test_twist_breaks_in_shear_at_the_analytic_step():
     assert sim.bonds().break_mode[0] == 2
 
 
-def test_separation_failure_when_contact_spheres_part():
-    cfg = bond(kn=1.0, sep=True)
+@pytest.mark.parametrize("sep_factor, limit_factor", [(None, 1.1), (1.04, 1.04)])
+def test_separation_failure_when_contact_spheres_part(sep_factor, limit_factor):
+    cfg = bond(kn=1.0, sep=True, sep_factor=sep_factor)
     dt, u = 1e-7, 1.0
     sim = pair_sim(cfg, dt=dt)
     sim.set_state(velocity=[[0, 0, 0], [u, 0, 0]])
-    # the bond ends when the centre distance exceeds 1.1 (r_i + r_j)
-    limit = 1.1 * 2 * R
+    # the bond ends when the centre distance exceeds separation_factor (r_i + r_j),
+    # by default the bonding range contact_radius_factor = 1.1
+    limit = limit_factor * 2 * R
     expected = math.floor((limit - (2 * R + GAP)) / (u * dt)) + 1
     got = break_step(sim, 2 * expected)
     assert abs(got - expected) <= 1            # the crossing may round either way

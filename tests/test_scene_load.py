@@ -592,6 +592,10 @@ def test_missing_scene_file(tmp_path):
          "exactly one of disk_radius"),
         ('disk_radius = "0.78 mm"\n', "", "bond", "exactly one of disk_radius"),
         ('critical_shear_stress = "1 MPa"\n', "", "bond.critical_shear_stress", "missing required key"),
+        ('disk_radius = "0.78 mm"', 'disk_radius = "0.78 mm"\nseparation_factor = 1.05', "bond.separation_factor",
+         "no effect without break_on_separation"),
+        ('disk_radius = "0.78 mm"', 'disk_radius = "0.78 mm"\nbreak_on_separation = true\nseparation_factor = 0.9',
+         "bond.separation_factor", ">= 1"),
     ],
 )
 def test_stalk_scene_errors(tmp_path, old, new, key, fragment):
@@ -647,6 +651,13 @@ def test_override_forms(tmp_path):
     assert scene.document["simulation"]["dt"] == "2e-7 s"
     # the file itself is untouched
     assert load_scene(path).interactions[0].restitution == 0.5
+
+
+def test_separation_factor_defaults_to_the_bonding_range(tmp_path):
+    base = edited(STALK_SCENE, ('disk_radius = "0.78 mm"', 'disk_radius = "0.78 mm"\nbreak_on_separation = true'))
+    assert load_scene(write(tmp_path, base)).bond.separation_factor is None
+    scene = load_scene(write(tmp_path, base), ["bond.separation_factor=1.04"])
+    assert scene.bond.separation_factor == pytest.approx(1.04)
 
 
 def test_override_mapping(tmp_path):

@@ -152,7 +152,8 @@ def bond_parameters(scene: Scene, assembly, pairs: np.ndarray) -> dict:
 
     A bond joining two cortex spheres takes the cortex stiffness and strength
     factors; every bond's strength (critical stresses and the separation
-    margin ``contact_radius_factor - 1``) is then multiplied by a lognormal
+    margin ``separation_factor - 1``, by default ``contact_radius_factor - 1``)
+    is then multiplied by a lognormal
     factor of mean 1 and coefficient of variation ``strength_scatter``,
     drawn from the scene's seed so a run is reproducible.
     """
@@ -167,7 +168,8 @@ def bond_parameters(scene: Scene, assembly, pairs: np.ndarray) -> dict:
         rng = np.random.default_rng([int(scene.simulation.seed), 0x5EED_B0D])
         s2 = np.log1p(b.strength_scatter**2)
         strength = strength * rng.lognormal(-0.5 * s2, np.sqrt(s2), m)
-    margin = (b.contact_radius_factor - 1.0) * strength
+    separation = b.contact_radius_factor if b.separation_factor is None else b.separation_factor
+    margin = (separation - 1.0) * strength
     return {
         "disk_radius_m": bond_disk_radius(scene, assembly, pairs),
         "normal_stiffness_per_area_N_per_m3": b.normal_stiffness_per_area_N_per_m3 * stiffness,

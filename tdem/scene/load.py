@@ -228,6 +228,7 @@ BOND = Table({
     "contact_radius_factor": Q("contact_radius_factor", "dimensionless", AT_LEAST_ONE),
     "formation_time": Q("formation_time_s", "s", NON_NEGATIVE),
     "break_on_separation": B("break_on_separation"),
+    "separation_factor": Q("separation_factor", "dimensionless", AT_LEAST_ONE),
     "damping_ratio": Q("damping_ratio", "dimensionless", NON_NEGATIVE),
     "cortex_stiffness_factor": Q("cortex_stiffness_factor", "dimensionless", POSITIVE),
     "cortex_strength_factor": Q("cortex_strength_factor", "dimensionless", POSITIVE),
@@ -1077,6 +1078,9 @@ def scene_from_document(document: dict, source_path: Optional[str] = None,
         if ("disk_radius" in values) == ("disk_radius_scale" in values):
             raise ctx.fail("bond", "give exactly one of disk_radius (fixed, e.g. \"0.78 mm\") or "
                                    "disk_radius_scale (times the smaller radius)")
+        if "separation_factor" in values and not values.get("break_on_separation", False):
+            raise ctx.fail("bond.separation_factor", "has no effect without break_on_separation = true; "
+                                                     "set that too, or remove separation_factor")
         bond = BondConfig(**_fields(values, BOND))
 
     walls = _build_walls(_as_list(document.get("walls"), "walls", ctx), ctx)

@@ -125,6 +125,10 @@ class BondConfig:
     contact_radius_factor: float = 1.1
     formation_time_s: float = 0.0
     break_on_separation: bool = False
+    # with break_on_separation: a bond ends when the centre distance exceeds this x (r_i + r_j).
+    # None: contact_radius_factor, the bonding range, so the breaking strain can be
+    # calibrated apart from which spheres bond
+    separation_factor: Optional[float] = None
     # viscous damping of the bond springs, as a ratio of critical damping (0 = off)
     damping_ratio: float = 0.0
     # bonds between two cortex spheres: stiffness (S_n, S_t) and strength (critical
