@@ -43,7 +43,7 @@ CASE_STEPS = {"packing": (100, 40), "coarse": (200, 50), "paper": (100, 20)}
 WARMUP_STEPS = {"packing": (20, 10), "coarse": (50, 20), "paper": (20, 5)}
 
 
-def packing_scene(n_target: int, backend: str, threads, seed: int = 1):
+def packing_scene(n_target: int, backend: str, threads, seed: int = 1, serial_below=None):
     """A pre-compressed box of about n_target glass spheres (1 mm radius), top wall moving down."""
     from tdem.scene.schema import (Interaction, Material, ParticleBody, Scene, SimulationConfig, Wall)
 
@@ -70,7 +70,8 @@ def packing_scene(n_target: int, backend: str, threads, seed: int = 1):
     )
     body = ParticleBody("particles", "glass", tuple(map(tuple, pos)), tuple(radii.tolist()))
     return Scene(
-        simulation=SimulationConfig(backend=backend, threads=threads, gravity_m_per_s2=(0.0, 0.0, -9.81)),
+        simulation=SimulationConfig(backend=backend, threads=threads, gravity_m_per_s2=(0.0, 0.0, -9.81),
+                                    **({} if serial_below is None else {"serial_below_particles": int(serial_below)})),
         materials=(glass, steel),
         interactions=(Interaction(("glass", "glass"), 0.5, 0.5, 0.1), Interaction(("glass", "steel"), 0.5, 0.5, 0.1)),
         bodies=(body,),
@@ -84,12 +85,14 @@ def _file_sha(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()[:12]
 
 
-def toml_scene(path: Path, backend: str, threads):
+def toml_scene(path: Path, backend: str, threads, serial_below=None):
     from tdem.scene import load_scene
 
     overrides = [f'simulation.backend="{backend}"']
     if threads:
         overrides.append(f"simulation.threads={int(threads)}")
+    if serial_below is not None:
+        overrides.append(f"simulation.serial_below_particles={int(serial_below)}")
     return load_scene(path, overrides)
 
 
@@ -152,13 +155,13 @@ def run_case(name: str, args) -> dict:
     t0 = time.perf_counter()
     if name == "packing":
         n_target = args.packing_n or (2000 if args.quick else 20000)
-        scene = packing_scene(n_target, args.backend, args.threads)
+        scene = packing_scene(n_target, args.backend, args.threads, serial_below=args.serial_below)
         label = f"cubic pre-compressed packing, {n_target} spheres requested"
     else:
         path = common.REPO / "scenes" / ("orss_coarse.toml" if name == "coarse" else "orss_paper.toml")
         if not path.exists():
             return {"case": name, "skipped": f"{path.relative_to(common.REPO)} does not exist"}
-        scene = toml_scene(path, args.backend, args.threads)
+        scene = toml_scene(path, args.backend, args.threads, args.serial_below)
         label = f"{path.relative_to(common.REPO)} (sha256 {_file_sha(path)})"
     sim = Simulation(scene)
     build_s = time.perf_counter() - t0
@@ -206,6 +209,9 @@ def main(argv=None) -> int:
     p.add_argument("--reps", type=int, default=None, help="timed repetitions (default 5; --quick 3)")
     p.add_argument("--steps", type=int, default=None, help="steps per repetition (default per case)")
     p.add_argument("--packing-n", type=int, default=None, help="spheres in the packing case")
+    p.add_argument("--serial-below", type=int, default=None, metavar="N",
+                   help="simulation.serial_below_particles for every case (the one-launch serial kernel "
+                        "below N spheres; 0 forces the parallel kernel, a large N the serial one)")
     args = p.parse_args(argv)
     args.quick = int(bool(args.quick))
     cases = args.cases.split(",") if args.cases else (["packing", "coarse"] if args.quick else

@@ -11,6 +11,7 @@ per step count and lets every replica slice that copy.
 """
 from __future__ import annotations
 
+import os
 from typing import List, Sequence
 
 import numpy as np
@@ -18,6 +19,27 @@ import numpy as np
 from tdem.engine.runtime import ensure_runtime
 from tdem.engine.setup import ReplicaSetup, bond_parameters
 from tdem.errors import SceneError, SimulationAborted
+
+# Measured crossover on 2 CPU threads (docs/benchmarks.md, section 1): the serial
+# many-steps kernel beat the parallel one on packings of 4,913 and 10,648 spheres
+# (1.6x, 1.2x) and the coarse stalk (2,851: 1.6x); the parallel one won at 19,683
+# (packing, 1.1x) and on the paper stalk (27,995: 1.5x).
+SERIAL_BELOW_PARTICLES = 12_000
+
+
+def use_serial_kernel(cfg, replica_particles: int) -> bool:
+    """Whether a CPU run takes the serial many-steps kernel (the two compute the same bits).
+
+    An explicit ``simulation.serial_below_particles`` decides alone. Otherwise a run
+    on one thread is always serial (parallel loops there only add a dispatch per
+    loop, 2.8x slower on the coarse stalk), and on more threads a replica below
+    SERIAL_BELOW_PARTICLES is. The size is a replica's, not the ensemble's: the
+    serial kernel's cost per sphere does not depend on how many replicas there are.
+    """
+    if cfg.serial_below_particles is not None:
+        return replica_particles < cfg.serial_below_particles
+    threads = cfg.threads or os.cpu_count() or 1
+    return threads == 1 or replica_particles < SERIAL_BELOW_PARTICLES
 
 
 class Engine:
@@ -55,7 +77,7 @@ class Engine:
         self._upload(n, q)
         if all(st.bond_pairs is not None for st in self.setups):
             self.upload_bonds([st.bond_pairs for st in self.setups])
-        self.serial = self.arch in ("x64", "arm64") and s.N < cfg.serial_below_particles
+        self.serial = self.arch in ("x64", "arm64") and use_serial_kernel(cfg, int(n.max()))
         initialise(s)
 
     # ------------------------------------------------------------------ set-up

@@ -34,8 +34,9 @@ class SimulationConfig:
     # `tdem view`: time steps between pictures when not chosen automatically
     steps_per_batch: int = 50
     threads: Optional[int] = None        # CPU threads (None: all cores)
-    # below this many particles (CPU only) steps run serially, many per kernel launch
-    serial_below_particles: int = 1024
+    # below this many particles (CPU only) steps run serially, many per kernel launch;
+    # None: automatic (one thread, or fewer than 12,000 particles: tdem.engine.engine)
+    serial_below_particles: Optional[int] = None
     # PFC-style local damping coefficient (0 = off); for quasi-static loading only
     local_damping: float = 0.0
 
