@@ -59,6 +59,7 @@ from tdem.measure.curve import find_rupture, initial_stiffness, nrmse, post_peak
 
 CENTRE_MOVED = "base parameter (surrogate centre differs from the scene's value)"
 AIC_TIE = 2.0   # AIC units within which candidates count as equally supported
+RUPTURE_DROP = 0.15   # the fall after a peak that makes it a rupture, in measured and model curves
 
 
 @dataclass
@@ -198,7 +199,7 @@ def scalars(d, f) -> Dict[str, Optional[float]]:
     d, f = d[ok], f[ok]
     if d.size < 3:
         return {q: None for q in SCALARS} | {"rupture_found": False}
-    r = find_rupture(d, f)
+    r = find_rupture(d, f, drop_fraction=RUPTURE_DROP)
     k = initial_stiffness(d, f)
     p = post_peak_drop(d, f, rupture=r) if r is not None else None
     if r is None:  # no 15 % fall within the stroke: the peak stands in for the rupture point
@@ -523,7 +524,6 @@ def simulate_design(cfg: LoopConfig, geo, grid, rupture_displacement_mm: float, 
 
 
 STROKE_SHARE = 0.84   # share of the model's stroke compared (room for chain effects that shorten it)
-RUPTURE_DROP = 0.15   # the fall that defines a rupture (find_rupture's default)
 
 
 def _fall_displacement(d, f, rupture) -> float:
@@ -550,7 +550,7 @@ def _check_rupture_in_range(curves, meas_sc, d_end_mm: float, stop_mm: float, cf
     for (d, f), sc in zip(curves, meas_sc):
         if not sc["rupture_found"]:
             continue
-        r = find_rupture(d, f)
+        r = find_rupture(d, f, drop_fraction=RUPTURE_DROP)
         d_fall = _fall_displacement(d, f, r)
         if d_fall > d_end_mm + 1e-9 and (worst is None or d_fall > worst[1]):
             worst = (r.displacement_mm, d_fall)
