@@ -1,6 +1,9 @@
 """Build (and cache) the packings of a scene for seeds 1..N, so a GPU check only loads them.
 
-    python benchmarks/prepare_packings.py [--scene scenes/orss_paper.toml] [--seeds 27]
+    python benchmarks/prepare_packings.py [--scene scenes/orss_paper.toml] [--seeds 27] [--ship]
+
+--ship copies each packing into scenes/packings/, where every checkout finds it
+(tdem.build.cache): for packings too slow to build on a user's first run.
 
 The cache is TDEM_CACHE_DIR (default .tdem-cache beside the repository, as for
 the tests and benchmarks); carry that folder to the GPU machine.
@@ -23,6 +26,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--scene", default="scenes/orss_paper.toml")
     p.add_argument("--seeds", type=int, default=27)
+    p.add_argument("--ship", action="store_true", help="copy the packings into scenes/packings/")
     args = p.parse_args(argv)
 
     from tdem.build import assemble
@@ -32,6 +36,18 @@ def main(argv=None) -> int:
         t0 = time.perf_counter()
         a = assemble(load_scene(args.scene, [f"simulation.seed={seed}"]))
         print(f"seed {seed:3d}: {a.n_particles} spheres in {time.perf_counter() - t0:.1f} s", flush=True)
+        if args.ship:
+            import shutil
+
+            from tdem.build.cache import SHIPPED_DIR, default_cache_dir
+
+            key = a.info["stalk"]["cache_key"]
+            SHIPPED_DIR.mkdir(parents=True, exist_ok=True)
+            for ext in ("npz", "json"):
+                src = default_cache_dir() / f"{key}.{ext}"
+                if src.is_file():
+                    shutil.copyfile(src, SHIPPED_DIR / f"{key}.{ext}")
+            print(f"  shipped as scenes/packings/{key}.npz", flush=True)
     cache = Path(os.environ["TDEM_CACHE_DIR"])
     print(f"packings cached in {cache} ({'inside' if REPO in cache.resolve().parents else 'outside'} the repository)")
     return 0

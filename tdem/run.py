@@ -264,6 +264,9 @@ class Recorder:
 
             self.snapshot_writer = SnapshotWriter(out / "snapshots", sim)
         self.initial_bonds = sim.n_bonds
+        from tdem.engine.setup import initial_contact_state
+
+        self.initial_contacts = initial_contact_state(scene, sim.assembly) if sim.assembly.info.get("stalk") else None
 
     def _marks(self, n: int) -> list:
         if n <= 0:
@@ -302,7 +305,8 @@ class Recorder:
                 if self.curve_rows:
                     d_prev, f_prev = self.curve_rows[-1][1] * 1e-3, self.curve_rows[-1][2]
                     self.work_J += 0.5 * (f + f_prev) * (disp - d_prev)
-                self.ke_max = max(self.ke_max, ke)
+                if sim.steps >= sim.settle_steps:   # the settling release is not the test's inertia
+                    self.ke_max = max(self.ke_max, ke)
                 self.curve_rows.append((t, disp * 1e3, f, intact, ke))
                 self.last_intact = intact
         if sim.steps in self.snap_steps and self.snapshot_writer is not None:
@@ -363,8 +367,18 @@ class Recorder:
             b = sim.bonds()
             modes = {name: int(np.count_nonzero(b.break_mode == code)) for code, name in
                      ((1, "tensile"), (2, "shear"), (3, "separation"))}
+            from tdem.build.bonds import bond_statistics
+
+            counts = bond_statistics(np.stack([b.i, b.j], axis=1), sim.n_particles, sim.assembly.region)
             summary.update(n_bonds=len(b), n_bonds_broken=int(np.count_nonzero(~b.intact)),
-                           bonds_per_particle=2.0 * len(b) / sim.n_particles, bonds_broken_by_mode=modes)
+                           bonds_per_particle=counts["bonds_per_particle"],
+                           coordination_number=counts["coordination_number"],
+                           bonds_by_region={k[len("n_bonds_"):]: v for k, v in counts.items()
+                                            if k.startswith("n_bonds_")},
+                           contact_radius_factor=scene.bond.contact_radius_factor if scene.bond else None,
+                           bonds_broken_by_mode=modes)
+        if self.initial_contacts is not None:
+            summary["initial_contacts"] = self.initial_contacts
         if self.loading is not None:
             tio.write_csv(out / "curve.csv",
                           ["time_s", "displacement_mm", "force_N", "intact_bonds", "kinetic_energy_J"],
@@ -400,6 +414,16 @@ class Recorder:
                 res["initial_stiffness_N_per_mm"] = float(initial_stiffness(touched[:, 1], touched[:, 2]))
             except ValueError:
                 res["initial_stiffness_N_per_mm"] = None
+        # the specimen must be at rest when the platen arrives: bonds broken and kinetic
+        # energy left at the first sample with the platen touching
+        contact = next((k for k, row in enumerate(self.curve_rows) if row[1] > 0.0), None)
+        if contact is not None:
+            row = self.curve_rows[contact]
+            if self.sim.n_bonds:
+                broke = self.sim.bonds().break_time_s
+                res["bonds_broken_before_contact"] = int(np.count_nonzero(broke[np.isfinite(broke)] < row[0]))
+            res["kinetic_energy_at_contact_J"] = float(row[4])
+            res["contact_time_s"] = float(row[0])
         ratio = self.ke_max / self.work_J if self.work_J > 0 else None
         res["platen_work_J"] = self.work_J
         res["peak_kinetic_energy_J"] = self.ke_max
@@ -453,7 +477,8 @@ def _print_summary(summary: dict, out) -> None:
              f"in {summary['wall_time_s']:.1f} s ({summary['particle_steps_per_s']:.3g} particle-steps/s, "
              f"{summary['backend']})"]
     if "n_bonds" in summary:
-        lines.append(f"bonds: {summary['n_bonds']} ({summary['bonds_per_particle']:.2f} per particle), "
+        lines.append(f"bonds: {summary['n_bonds']} ({summary['bonds_per_particle']:.2f} per particle, "
+                     f"coordination number {summary['coordination_number']:.2f}), "
                      f"{summary['n_bonds_broken']} broken")
     if "rupture_force_N" in summary:
         if summary["rupture_force_N"] is not None:

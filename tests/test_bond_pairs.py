@@ -50,7 +50,9 @@ def test_simple_cubic_lattice_has_six_neighbours_inside():
     pairs = find_bond_pairs(x, r, 1.1)
     assert len(pairs) == 3 * k * k * (k - 1)
     stats = bond_statistics(pairs, len(x))
-    assert stats["bonds_per_particle"] == pytest.approx(2 * 3 * k * k * (k - 1) / k**3)
+    # B / N counts each bond once; 2 B / N is the mean number of bonds at a sphere
+    assert stats["bonds_per_particle"] == pytest.approx(3 * k * k * (k - 1) / k**3)
+    assert stats["coordination_number"] == pytest.approx(2 * 3 * k * k * (k - 1) / k**3)
     assert stats["n_isolated"] == 0
     assert stats["max_bonds_on_one_particle"] == 6
     # sqrt 2 < 1.42 < sqrt 3: the edge neighbours join, the body diagonals do not
@@ -58,15 +60,88 @@ def test_simple_cubic_lattice_has_six_neighbours_inside():
 
 
 def test_bond_statistics_counts():
+    # a hand-built list: 0-1, 1-2 on four spheres; sphere 3 has no bond
     pairs = np.array([[0, 1], [1, 2]])
     stats = bond_statistics(pairs, 4)
     assert stats["n_bonds"] == 2
-    assert stats["bonds_per_particle"] == pytest.approx(1.0)
+    assert stats["bonds_per_particle"] == pytest.approx(2 / 4)   # B / N
+    assert stats["coordination_number"] == pytest.approx(4 / 4)  # 2 B / N = mean degree (1 + 2 + 1 + 0) / 4
     assert stats["n_isolated"] == 1
     assert stats["max_bonds_on_one_particle"] == 2
+
+
+def test_bond_statistics_by_region():
+    # spheres 0, 1 cortex; 2, 3, 4 pith
+    region = np.array([1, 1, 2, 2, 2])
+    pairs = np.array([[0, 1], [1, 2], [0, 3], [2, 3], [3, 4], [2, 4]])
+    stats = bond_statistics(pairs, 5, region)
+    assert (stats["n_bonds_cortex_cortex"], stats["n_bonds_cortex_pith"], stats["n_bonds_pith_pith"]) == (1, 2, 3)
+    assert stats["bonds_per_particle"] == pytest.approx(6 / 5)
+    assert stats["coordination_number"] == pytest.approx(12 / 5)
+
+
+def test_paper_counts_are_bonds_over_particles():
+    # the paper: 156,638 bonds on 34,054 spheres, "4.60"
+    pairs = np.zeros((156_638, 2), np.int64)
+    stats = bond_statistics(pairs, 34_054)
+    assert round(stats["bonds_per_particle"], 2) == 4.60
+    assert round(stats["coordination_number"], 2) == 9.20
+
+
+def test_contact_radius_factor_for_a_target_count():
+    from tdem.build.bonds import contact_radius_factor_for
+
+    rng = np.random.default_rng(3)
+    x = rng.random((600, 3)) * 6e-3
+    r = rng.uniform(0.2e-3, 0.35e-3, 600)
+    for target in (1.5, 3.0, 4.6):
+        f = contact_radius_factor_for(x, r, target)
+        got = len(find_bond_pairs(x, r, f)) / len(r)
+        assert target <= got < target + 0.05
+        # the factor is the smallest that reaches it: a hair less falls short
+        assert len(find_bond_pairs(x, r, f - 2e-4)) / len(r) < target
+    with pytest.raises(ValueError, match="bonds per particle"):
+        contact_radius_factor_for(x, r, 1000.0)
 
 
 def test_empty_and_single_inputs():
     assert find_bond_pairs(np.zeros((1, 3)), np.ones(1), 1.1).shape == (0, 2)
     far = np.array([[0.0, 0, 0], [10.0, 0, 0]])
     assert find_bond_pairs(far, np.ones(2), 1.1).shape == (0, 2)
+
+
+def test_target_count_mode_on_the_mini_packing():
+    from pathlib import Path
+
+    from tdem.build import assemble
+    from tdem.engine.setup import prepare
+    from tdem.scene import load_scene
+
+    scene = load_scene(Path(__file__).resolve().parents[1] / "scenes" / "orss_mini.toml")
+    assert scene.bond.target_bonds_per_particle == pytest.approx(4.60)
+    a = assemble(scene)
+    setup = prepare(scene, a)
+    pairs = setup.bond_pairs
+    assert len(pairs) / a.n_particles == pytest.approx(4.60, abs=0.05)
+    # the chosen factor is reported on the set-up's scene, and bonds exactly the pairs within it
+    factor = setup.scene.bond.contact_radius_factor
+    assert factor > 1.0
+    d = np.linalg.norm(a.position[:, None, :] - a.position[None, :, :], axis=2)
+    within = d <= factor * (a.radius[:, None] + a.radius[None, :])
+    np.fill_diagonal(within, False)
+    assert int(within.sum()) // 2 == len(pairs)
+
+
+def test_count_and_range_are_mutually_exclusive(tmp_path):
+    from pathlib import Path
+
+    from tdem.errors import SceneError
+    from tdem.scene import load_scene
+
+    text = (Path(__file__).resolve().parents[1] / "scenes" / "orss_mini.toml").read_text()
+    bad = tmp_path / "both.toml"
+    bad.write_text(text.replace("target_bonds_per_particle = 4.60", "target_bonds_per_particle = 4.60\n"
+                                "contact_radius_factor = 1.2"))
+    with pytest.raises(SceneError, match="contact_radius_factor .* or target_bonds_per_particle") as err:
+        load_scene(bad)
+    assert "\n" not in str(err.value) and "both.toml" in str(err.value)

@@ -16,7 +16,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 MINI = ROOT / "scenes" / "orss_mini.toml"
-SHORT = ['walls.1.stop_displacement="3.2 mm"']
+SHORT = []   # the whole 6 mm: the mini segment's 15 % drop comes at about 5 mm
 # timings vary; the scene hash covers the overrides that pick the stepping mode
 VOLATILE = {"wall_time_s", "build_time_s", "particle_steps_per_s", "scene", "scene_hash"}
 
@@ -54,6 +54,31 @@ def test_mini_compresses_breaks_bonds_and_ruptures(mini_run):
     np.testing.assert_allclose(top["fz_N"], curve["force_N"], rtol=1e-12, atol=1e-12)
     assert (out / "curve.png").stat().st_size > 1000
     assert s["quasi_static_ratio"] is not None
+
+
+def test_mini_specimen_is_at_rest_when_the_platen_arrives(mini_run):
+    out, s = mini_run
+    curve = np.genfromtxt(out / "curve.csv", delimiter=",", names=True)
+    # no bond breaks while the specimen settles, before the platen first touches it
+    assert s["bonds_broken_before_contact"] == 0
+    before = curve["displacement_mm"] <= 0.0
+    assert np.all(curve["intact_bonds"][before] == s["n_bonds"])
+    # the kinetic energy left at first contact is negligible next to the work done to rupture
+    work_to_rupture = np.trapezoid(curve["force_N"][curve["displacement_mm"] <= s["rupture_displacement_mm"]],
+                                   curve["displacement_mm"][curve["displacement_mm"] <= s["rupture_displacement_mm"]]
+                                   * 1e-3)
+    assert s["kinetic_energy_at_contact_J"] < 1e-3 * work_to_rupture
+
+
+def test_mini_segment_stays_put_along_its_axis(mini_run):
+    from tdem.build import assemble
+    from tdem.scene import load_scene
+
+    out, s = mini_run
+    start = assemble(load_scene(MINI)).position
+    end = np.load(out / "final_state.npz")["position"]
+    # the stalk axis is x; the end planes hold the segment, so its centroid keeps its place
+    assert abs(end[:, 0].mean() - start[:, 0].mean()) < 0.2e-3
 
 
 def _run_subprocess(out, extra):

@@ -33,20 +33,41 @@ def test_orss_scenes_share_the_papers_physics():
     assert paper.simulation.density_scale == 1.0
 
 
+def test_paper_packing_ships_with_the_scene():
+    # building it takes about 25 minutes on one core, so it ships in scenes/packings/;
+    # a builder change that moves the key must ship the new packing too
+    from tdem.build.cache import SHIPPED_DIR
+    from tdem.build.stalk import packing_key
+    from tdem.scene import load_scene
+
+    scene = load_scene(ROOT / "scenes" / "orss_paper.toml")
+    key = packing_key(scene.bodies[0], scene.simulation.seed)
+    assert (SHIPPED_DIR / f"{key}.npz").is_file() and (SHIPPED_DIR / f"{key}.json").is_file(), (
+        "scenes/packings/ lacks the paper packing for this builder: run "
+        "python benchmarks/prepare_packings.py --seeds 1 --ship")
+
+
 @pytest.mark.slow
-def test_paper_stalk_builds_and_steps_on_cpu():
+def test_paper_stalk_has_the_papers_counts_and_steps_on_cpu():
+    from tdem.build.bonds import bond_statistics
     from tdem.engine.simulation import Simulation
     from tdem.scene import load_scene
 
     scene = load_scene(ROOT / "scenes" / "orss_paper.toml")
     sim = Simulation(scene)
     info = sim.assembly.info["stalk"]
-    assert info["n_cortex"] == 11 * 24
-    assert sim.n_particles > 25_000
-    assert info["pith_solid_fraction"] >= 0.55
-    assert sim.n_bonds > 3 * sim.n_particles
-    x0 = sim.positions_m()
+    # the paper: 264 cortex + 30,272 small + 3,518 large = 34,054 spheres, 156,638 bonds, 43.3 % filling rate
+    assert (info["n_cortex"], info["n_pith_small"], info["n_pith_large"]) == (264, 30_272, 3_518)
+    r, pith = sim.assembly.radius, sim.assembly.region == 2
+    rate = np.sum(4.0 / 3.0 * np.pi * r[pith] ** 3) / (np.pi * 7.5e-3**2 * 19.8e-3)
+    assert rate == pytest.approx(0.433, abs=0.01)
+    b = sim.bonds()
+    counts = bond_statistics(np.stack([b.i, b.j], axis=1), sim.n_particles, sim.assembly.region)
+    assert counts["bonds_per_particle"] == pytest.approx(4.60, abs=0.05)
+    assert counts["n_bonds_cortex_pith"] > 0.05 * counts["n_bonds"]
+    # every bonded pair lies within the chosen contact radius, brute force on the bond list
+    x = sim.positions_m()
+    d = np.linalg.norm(x[b.i] - x[b.j], axis=1)
+    assert np.all(d <= sim.scene.bond.contact_radius_factor * (r[b.i] + r[b.j]) * (1 + 1e-12))
     sim.step(3)
     assert sim.steps == 3 and np.all(np.isfinite(sim.positions_m()))
-    assert sim.n_intact_bonds() == sim.n_bonds
-    assert np.abs(sim.positions_m() - x0).max() < 1e-6

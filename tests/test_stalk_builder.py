@@ -4,6 +4,7 @@ Small stalks only (5.4 mm long, coarse pith spheres) so the file runs in
 seconds; every property is checked by an independent computation.
 """
 import math
+from pathlib import Path
 from dataclasses import replace
 
 import numpy as np
@@ -332,3 +333,119 @@ def test_damaged_cache_entry_is_rebuilt(tmp_path, monkeypatch):
     assert again.info["cache_hit"] is False
     assert np.array_equal(again.position, first.position)
     assert build_stalk(body, seed=11, cache_dir=None).info["cache_hit"] is True
+
+
+# --------------------------------------------------------------------------- compressed pith
+
+
+def compressed_body(**kw):
+    base = dict(packing="compressed", target_filling_rate=0.33, target_solid_fraction=0.58,
+                small=PithMode(0.45e-3, 0.025e-3, 0.896), large=PithMode(0.65e-3, 0.025e-3, 0.104))
+    base.update(kw)
+    return coarse_body(**base)
+
+
+@pytest.fixture(scope="module")
+def compressed():
+    return build_stalk(compressed_body(), seed=3, cache_dir=None)
+
+
+def test_compressed_pith_reaches_the_filling_rate(compressed):
+    p = compressed
+    pith = p.region == 2
+    # the paper's definition: pith solid over the whole stalk cylinder, computed here from the radii
+    rate = sphere_volume(p.radius[pith]).sum() / (math.pi * R1**2 * LENGTH)
+    assert rate == pytest.approx(0.33, abs=0.004)   # within one sphere of the target
+    assert p.info["filling_rate"] == pytest.approx(rate, rel=1e-12)
+
+
+def test_compressed_pith_fills_between_the_cortex_spheres_and_stays_inside(compressed):
+    p = compressed
+    pith = p.region == 2
+    rho = np.hypot(p.position[pith, 0], p.position[pith, 1])
+    r3 = THICK / 2
+    # every pith sphere inside the cortex centre line and the stalk's ends; the bound is a
+    # soft (Hertz) wall, so a sphere may press past it by a contact overlap, here below 1e-3 r
+    r = p.radius[pith]
+    assert np.all(rho + r <= R1 - r3 + 1e-3 * r)
+    z = p.position[pith, 2]
+    assert np.all(z - r >= -1e-3 * r) and np.all(z + r <= LENGTH + 1e-3 * r)
+    # some reach past the inner face of the cortex (the overlap-free pith stops at R1 - 2 r3)
+    assert np.any(rho + p.radius[pith] > R1 - 2 * r3 + 0.1 * r3)
+    # and touch a cortex sphere: brute force over all cortex-pith pairs
+    d = cdist(p.position[pith], p.position[p.region == 1])
+    gap = d - p.radius[pith][:, None] - r3
+    assert np.count_nonzero(gap.min(axis=1) < 0.01 * r3) > 20
+
+
+def test_compressed_pith_is_balanced_with_small_overlaps(compressed):
+    p = compressed
+    d = cdist(p.position, p.position)
+    np.fill_diagonal(d, np.inf)
+    overlap = p.radius[:, None] + p.radius[None, :] - d
+    ratio = overlap / np.minimum(p.radius[:, None], p.radius[None, :])
+    cortex = p.region == 1
+    ratio[np.ix_(cortex, cortex)] = -np.inf   # this body's 0.9 mm cortex spheres overlap by design
+    # below the jamming point the Hertz quench leaves (almost) no overlap
+    assert ratio.max() < 1e-3
+    assert p.info["max_pith_overlap_ratio"] == pytest.approx(max(0.0, ratio.max()), rel=1e-9, abs=1e-12)
+    assert p.info["pack_force_imbalance"] <= 0.01 or p.info["max_initial_overlap_ratio"] < 1e-3
+
+
+def test_compressed_pith_deterministic_per_seed(compressed):
+    again = build_stalk(compressed_body(), seed=3, cache_dir=None)
+    np.testing.assert_array_equal(again.position, compressed.position)
+    np.testing.assert_array_equal(again.radius, compressed.radius)
+    other = build_stalk(compressed_body(), seed=4, cache_dir=None)
+    pith = compressed.region == 2
+    assert not np.array_equal(other.position[other.region == 2][:50], compressed.position[pith][:50])
+
+
+def test_past_jamming_the_pith_overlaps_and_reports_it():
+    dense = build_stalk(compressed_body(target_filling_rate=0.42), seed=3, cache_dir=None)
+    # above the jamming point the spheres cannot all fit: they overlap, and the info says so
+    assert dense.info["filling_rate"] == pytest.approx(0.42, abs=0.004)
+    assert dense.info["max_initial_overlap_ratio"] > 0.01
+    assert dense.info["mean_initial_overlap_m"] > 0.0
+
+
+def test_counts_mode_draws_exact_counts_and_scales_radii_to_the_rate():
+    body = compressed_body(small=PithMode(0.45e-3, 0.025e-3, 0.896, count=300),
+                           large=PithMode(0.65e-3, 0.025e-3, 0.104, count=35))
+    p = build_stalk(body, seed=3, cache_dir=None)
+    assert (p.info["n_pith_small"], p.info["n_pith_large"]) == (300, 35)
+    pith = p.region == 2
+    assert sphere_volume(p.radius[pith]).sum() / (math.pi * R1**2 * LENGTH) == pytest.approx(0.33, rel=1e-9)
+    scale = p.info["pith_radius_scale"]
+    small = p.radius[pith][p.mode[pith] == 1] / scale
+    # unscaled, the radii are the mode's truncated normal
+    assert np.all(np.abs(small - 0.45e-3) <= 3 * 0.025e-3 + 1e-12)
+
+
+def test_into_cortex_needs_the_compressed_packing():
+    with pytest.raises(SceneError, match="into_cortex"):
+        build_stalk(coarse_body(into_cortex=True), seed=3, cache_dir=None)
+
+
+def test_initial_pith_pressure_is_the_virial_of_the_hertz_forces():
+    from types import SimpleNamespace
+
+    from tdem.engine.setup import initial_contact_state
+    from tdem.scene import load_scene
+
+    scene = load_scene(Path(__file__).resolve().parents[1] / "scenes" / "orss_mini.toml")
+    r = np.array([0.4e-3, 0.5e-3, 0.3e-3])
+    delta = 2e-6
+    x = np.array([[0.0, 0.0, 0.0], [0.9e-3 - delta, 0.0, 0.0], [0.0, 5e-3, 0.0]])
+    a = SimpleNamespace(radius=r, position=x, material=np.zeros(3, np.int32), region=np.full(3, 2, np.int8),
+                        info={"stalk": {"pith_semi_axes_m": [5e-3, 5e-3], "cortex_radius_m": 1e-3, "length_m": 4e-3}})
+    got = initial_contact_state(scene, a)
+    # Hertz by hand: E* of two ORSS spheres (E = 2 G (1 + nu)), R* of the pair
+    e = 2 * 4.56e6 * 1.4
+    e_star = 1.0 / (2 * (1 - 0.4**2) / e)
+    r_star = 0.4e-3 * 0.5e-3 / 0.9e-3
+    force = 4.0 / 3.0 * e_star * math.sqrt(r_star) * delta**1.5
+    volume = math.pi * 6e-3 * 6e-3 * 4e-3      # the cylinder the cortex centres enclose
+    assert got["n_overlapping_pairs"] == 1
+    assert got["max_initial_overlap_m"] == pytest.approx(delta, rel=1e-9)
+    assert got["pith_pressure_Pa"] == pytest.approx(force * (0.9e-3 - delta) / (3 * volume), rel=1e-9)

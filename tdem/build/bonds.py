@@ -79,19 +79,57 @@ def find_bond_pairs(position, radius, contact_radius_factor: float) -> np.ndarra
     return pairs_within(position, radius, contact_radius_factor, 0.0, sort=True)
 
 
-def bond_statistics(pairs, n: int) -> dict:
+def bond_statistics(pairs, n: int, region=None) -> dict:
     """Counts for a bond list over ``n`` particles.
 
-    ``bonds_per_particle`` is 2 M / N, the quantity the paper calls the
-    average coordination number (4.60 for 156,638 bonds on 34,054 spheres).
+    ``bonds_per_particle`` is B / N, the paper's "4.60" (156,638 bonds on
+    34,054 spheres); ``coordination_number`` is 2 B / N, the bonds meeting
+    at a particle on average (9.20 for the paper). With ``region`` (per
+    particle: 1 cortex, 2 pith) the bonds are also counted by the regions
+    they join.
     """
     pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
     n = int(n)
+    m = int(pairs.shape[0])
     degree = np.bincount(pairs.ravel(), minlength=n) if n > 0 else np.zeros(0, np.int64)
-    return {
-        "n_bonds": int(pairs.shape[0]),
+    out = {
+        "n_bonds": m,
         "n_particles": n,
-        "bonds_per_particle": (2.0 * pairs.shape[0] / n) if n > 0 else 0.0,
+        "bonds_per_particle": (m / n) if n > 0 else 0.0,
+        "coordination_number": (2.0 * m / n) if n > 0 else 0.0,
         "n_isolated": int(np.count_nonzero(degree == 0)),
         "max_bonds_on_one_particle": int(degree.max()) if n > 0 else 0,
     }
+    if region is not None:
+        reg = np.asarray(region)
+        ri, rj = reg[pairs[:, 0]], reg[pairs[:, 1]]
+        cortex_i, cortex_j = ri == 1, rj == 1
+        pith_i, pith_j = ri == 2, rj == 2
+        out["n_bonds_cortex_cortex"] = int(np.count_nonzero(cortex_i & cortex_j))
+        out["n_bonds_cortex_pith"] = int(np.count_nonzero((cortex_i & pith_j) | (pith_i & cortex_j)))
+        out["n_bonds_pith_pith"] = int(np.count_nonzero(pith_i & pith_j))
+    return out
+
+
+def contact_radius_factor_for(position, radius, target_bonds_per_particle: float, hi: float = 2.0) -> float:
+    """The contact radius factor at which the packing has B / N = the target.
+
+    A pair bonds when d / (r_i + r_j) <= factor, so the factor is the k-th
+    smallest such ratio, k = ceil(target x N): exactly k bonds (ties
+    aside), and any smaller factor has fewer. Never below 1, so every
+    touching pair is bonded. Raises ValueError when even ``hi`` gives too few.
+    """
+    x = np.asarray(position, dtype=np.float64)
+    r = np.asarray(radius, dtype=np.float64)
+    n = len(r)
+    k = int(np.ceil(float(target_bonds_per_particle) * n - 1e-9))
+    pairs = pairs_within(x, r, hi, 0.0, sort=False)
+    if len(pairs) < k:
+        raise ValueError(f"even a contact radius factor of {hi:g} gives only {len(pairs) / n:.3f} bonds per "
+                         f"particle")
+    if k <= 0:
+        return 1.0
+    i, j = pairs[:, 0], pairs[:, 1]
+    ratio = np.linalg.norm(x[i] - x[j], axis=1) / (r[i] + r[j])
+    # a hair above the k-th ratio, so the k-th pair passes the d <= factor (r_i + r_j) test despite rounding
+    return float(max(1.0, np.partition(ratio, k - 1)[k - 1] * (1.0 + 1e-12)))

@@ -9,6 +9,12 @@ first, so a json on disk means a complete entry.
 
 Bump :data:`BUILDER_VERSION` whenever a builder change would give different
 spheres for the same inputs.
+
+Packings that take long to build (the paper's 34,054-sphere stalk grows past
+jamming for about 25 minutes on one core) ship with the project in
+``scenes/packings/``, keyed the same way: a key found there is read from it
+and never written to it. ``benchmarks/prepare_packings.py --ship`` refreshes
+them after a builder change.
 """
 from __future__ import annotations
 
@@ -26,7 +32,10 @@ from tdem.io import write_json, write_npz
 
 # bump whenever the builder would place spheres differently for the same inputs:
 # a packing cached by an older builder must never be served as this one's
-BUILDER_VERSION = "stalk-2"
+BUILDER_VERSION = "stalk-4"
+
+
+SHIPPED_DIR = Path(__file__).resolve().parents[2] / "scenes" / "packings"
 
 
 def default_cache_dir() -> Path:
@@ -63,6 +72,20 @@ def cache_key(key_inputs: dict) -> str:
     return hashlib.sha256(text.encode("ascii")).hexdigest()
 
 
+def _read_entry(folder: Path, key: str):
+    npz_path, json_path = folder / f"{key}.npz", folder / f"{key}.json"
+    if not (json_path.is_file() and npz_path.is_file()):
+        return None
+    try:
+        with open(json_path, "r", encoding="utf-8") as fh:
+            info = json.load(fh)
+        with np.load(npz_path, allow_pickle=False) as data:
+            arrays = {name: data[name] for name in data.files}
+        return arrays, info
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile):
+        return None  # a damaged entry: build again
+
+
 def cached(
     key_inputs: dict,
     builder: Callable[[], Tuple[dict, dict]],
@@ -78,15 +101,10 @@ def cached(
     folder = Path(cache_dir).expanduser() if cache_dir is not None else default_cache_dir()
     npz_path = folder / f"{key}.npz"
     json_path = folder / f"{key}.json"
-    if json_path.is_file() and npz_path.is_file():
-        try:
-            with open(json_path, "r", encoding="utf-8") as fh:
-                info = json.load(fh)
-            with np.load(npz_path, allow_pickle=False) as data:
-                arrays = {name: data[name] for name in data.files}
-            return arrays, info, True, key
-        except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile):
-            pass  # a damaged entry: build again below
+    for where in (SHIPPED_DIR, folder):
+        entry = _read_entry(where, key)
+        if entry is not None:
+            return entry[0], entry[1], True, key
     arrays, info = builder()
     try:
         write_npz(npz_path, **arrays)

@@ -3,11 +3,17 @@
 The pith is the stalk's core inside the cortex ring. Its spheres follow two
 normal radius distributions (each truncated to mean +- 3 sd) mixed by number
 or by solid volume, in the amount that fills the region to a target solid
-fraction, and must end with (near) zero overlap, because an overlap present
-when the bonds form is a pre-load the Hertz law releases in the first steps
-(physics.md, "Packing before bonding").
+fraction. Two quenches:
 
-Packing method (a collective-rearrangement / soft-sphere quench):
+- :func:`pack_region`, overlap-free: ends with (near) zero overlap inside
+  the cortex, or fails past jamming (below);
+- :func:`pack_compressed`, the paper's dense pith: grows the spheres among
+  the fixed cortex spheres under Hertz repulsion, past jamming if asked,
+  and ends force-balanced. An overlap left when the bonds form is a
+  pre-load (physics.md, "Packing before bonding"); the stalk builder
+  reports it.
+
+Overlap-free method (a collective-rearrangement / soft-sphere quench):
 
 1. draw the radii for the target solid volume;
 2. place the centres uniformly at random in the region, with the radii
@@ -187,6 +193,9 @@ class PithRegion:
     b: float
     inset: float
     length: float
+    # True: only the centre must keep ``inset`` from the surface (the sphere
+    # itself may reach past it, into the pockets between cortex spheres)
+    centre_bound: bool = False
 
     @property
     def is_circle(self) -> bool:
@@ -223,7 +232,7 @@ class PithRegion:
 
         Returns the mask of moved centres.
         """
-        need = self.inset + r
+        need = self._need(r)
         if self.is_circle:
             rho = np.hypot(x[:, 0], x[:, 1])
             limit = self.a - need
@@ -259,10 +268,14 @@ class PithRegion:
         x[high, 2] = self.length - r[high]
         return out | low | high
 
+    def _need(self, r: np.ndarray) -> np.ndarray:
+        r = np.asarray(r, dtype=np.float64)
+        return np.full_like(r, self.inset) if self.centre_bound else self.inset + r
+
     def sample(self, rng: np.random.Generator, r: np.ndarray) -> np.ndarray:
         """Uniform random centres inside the region for radii r."""
         n = len(r)
-        need = self.inset + r
+        need = self._need(r)
         u = rng.random(n)
         phi = rng.random(n) * 2.0 * math.pi
         rad = np.sqrt(u)
@@ -306,6 +319,37 @@ class _PairList:
         f = self.bt @ (dx * push[:, None])
         ratio = float(np.max(delta / (s * self.r_min)))
         return f, max(ratio, 0.0)
+
+
+class _Fire:
+    """FIRE minimisation steps (Bitzek et al. 2006, Phys. Rev. Lett. 97, 170201), unit mass."""
+
+    n_min, f_inc, f_dec, alpha0, f_alpha = 5, 1.1, 0.5, 0.1, 0.99
+
+    def __init__(self, dt_max: float, dt: float = 0.1):
+        self.dt_max, self.dt = dt_max, dt
+        self.alpha, self.since_negative = self.alpha0, 0
+
+    def advance(self, x: np.ndarray, v: np.ndarray, f: np.ndarray) -> np.ndarray:
+        """Mix v towards f (or stop it when going uphill), kick and drift x in place; returns v."""
+        power = float(np.einsum("ij,ij->", f, v))
+        if power > 0.0:
+            vn = math.sqrt(float(np.einsum("ij,ij->", v, v)))
+            fn = math.sqrt(float(np.einsum("ij,ij->", f, f)))
+            if fn > 0.0:
+                v = (1.0 - self.alpha) * v + (self.alpha * vn / fn) * f
+            self.since_negative += 1
+            if self.since_negative > self.n_min:
+                self.dt = min(self.dt * self.f_inc, self.dt_max)
+                self.alpha *= self.f_alpha
+        else:
+            v[:] = 0.0
+            self.dt *= self.f_dec
+            self.alpha = self.alpha0
+            self.since_negative = 0
+        v += f * self.dt
+        x += v * self.dt
+        return v
 
 
 def max_overlap_ratio(x: np.ndarray, r: np.ndarray) -> tuple:
@@ -355,11 +399,8 @@ def pack_region(
     last_growth = 0
     rebuilds = 0
 
-    # FIRE parameters (Bitzek et al. 2006); the unit "mass" and unit
-    # stiffness per contact make the stable step about 2 / sqrt(2 z) ~ 0.4
-    dt_max, dt = 0.35, 0.1
-    n_min, f_inc, f_dec, alpha0, f_alpha = 5, 1.1, 0.5, 0.1, 0.99
-    alpha, since_negative = alpha0, 0
+    # the unit "mass" and unit stiffness per contact make the stable step about 2 / sqrt(2 z) ~ 0.4
+    fire = _Fire(dt_max=0.35)
 
     pairs = None
     x_ref = None
@@ -406,23 +447,7 @@ def pack_region(
                 it,
             )
 
-        power = float(np.einsum("ij,ij->", f, v))
-        if power > 0.0:
-            vn = math.sqrt(float(np.einsum("ij,ij->", v, v)))
-            fn = math.sqrt(float(np.einsum("ij,ij->", f, f)))
-            if fn > 0.0:
-                v = (1.0 - alpha) * v + (alpha * vn / fn) * f
-            since_negative += 1
-            if since_negative > n_min:
-                dt = min(dt * f_inc, dt_max)
-                alpha *= f_alpha
-        else:
-            v[:] = 0.0
-            dt *= f_dec
-            alpha = alpha0
-            since_negative = 0
-        v += f * dt
-        x += v * dt
+        v = fire.advance(x, v, f)
         moved = region.project(x, s * r)
         v[moved] = 0.0
         if progress is not None and it % 500 == 0:
@@ -447,4 +472,169 @@ def pack_region(
         "pack_time_s": time.perf_counter() - t0,
         "max_overlap_m": final_m,
         "max_overlap_ratio": final_ratio,
+    }
+
+
+# --------------------------------------------------------------------------- compressed pith
+
+
+def _hertz_forces(b, bt, i, j, x, rs, movable):
+    """Hertz overlap forces sqrt(R*) delta^1.5 (unit modulus) on every sphere.
+
+    Returns (forces (N, 3), pair overlap delta, pair force magnitude).
+    """
+    dx = b @ x
+    d = np.sqrt(np.einsum("ij,ij->i", dx, dx))
+    delta = rs[i] + rs[j] - d
+    pos = np.maximum(delta, 0.0)
+    r_star = rs[i] * rs[j] / (rs[i] + rs[j])
+    fmag = np.sqrt(r_star) * pos * np.sqrt(pos)
+    f = bt @ (dx * (fmag / np.where(d > 0.0, d, 1e-300))[:, None])
+    f[~movable] = 0.0
+    return f, delta, fmag
+
+
+def _soft_boundary(reg: PithRegion, x: np.ndarray, r: np.ndarray):
+    """Hertz-like push back into a circular region: sqrt(r) e^1.5 for a sphere e past the bound.
+
+    A hard projection would pin the outer spheres with an unbalanced net
+    force, so the quench could never call the pith balanced; a soft wall
+    balances them like any contact. Returns (forces, magnitudes of the
+    wall contacts that push).
+    """
+    f = np.zeros_like(x)
+    mags = []
+    rho = np.hypot(x[:, 0], x[:, 1])
+    side = rho - (reg.a - reg._need(r))
+    hit = side > 0.0
+    if np.any(hit):
+        m = np.sqrt(r[hit]) * side[hit] ** 1.5
+        f[hit, 0] -= m * x[hit, 0] / rho[hit]
+        f[hit, 1] -= m * x[hit, 1] / rho[hit]
+        mags.append(m)
+    for excess, sign in ((r - x[:, 2], 1.0), (x[:, 2] - (reg.length - r), -1.0)):
+        hit = excess > 0.0
+        if np.any(hit):
+            m = np.sqrt(r[hit]) * excess[hit] ** 1.5
+            f[hit, 2] += sign * m
+            mags.append(m)
+    return f, (np.concatenate(mags) if mags else np.zeros(0))
+
+
+def pack_compressed(
+    region: PithRegion,
+    radius: np.ndarray,
+    rng: np.random.Generator,
+    fixed_position: np.ndarray,
+    fixed_radius: np.ndarray,
+    start_fraction: float = 0.35,
+    growth: float = 2e-3,
+    growth_balance: float = 0.1,
+    final_balance: float = 0.01,
+    max_iterations: int = 60000,
+    start_inset: float = None,
+    overlap_free: float = 1e-4,
+    growth_patience: int = 200,
+    progress=None,
+):
+    """Grow ``radius`` spheres inside ``region`` and among fixed spheres, past jamming.
+
+    The paper's pith is denser than any overlap-free random packing
+    (physics.md): its spheres must overlap. The quench is the one of
+    :func:`pack_region`, with two changes: the repulsion is Hertz's
+    (force sqrt(R*) delta^1.5, energy ~ delta^2.5), so the overlaps that
+    remain at the end are those of a Hertzian pith at rest; and growth does
+    not wait for the overlaps to vanish, only for the forces to balance
+    (largest net force on a sphere below ``growth_balance`` x the mean contact
+    force), so the spheres keep growing after they jam. The fixed spheres (the
+    cortex) are obstacles that confine the pith; at full size the quench goes
+    on until the imbalance is below ``final_balance`` or ``max_iterations``.
+    The centres start uniformly in the region inset by ``start_inset`` (by
+    default the region's own), clear of the fixed spheres: a centre drawn
+    inside the cortex layer can sit on a cortex ring's plane, where the
+    cortex pushes cancel, and stay wedged between two cortex spheres.
+
+    Returns ``(positions (N, 3), stats)``; lengths are scaled by the median
+    radius inside, so the FIRE step is the same for any sphere size.
+    """
+    r = np.asarray(radius, dtype=np.float64)
+    n = len(r)
+    t0 = time.perf_counter()
+    if not region.is_circle:
+        raise ValueError("the compressed pith is built for circular sections only")
+    if n == 0:
+        return np.zeros((0, 3)), {"iterations": 0, "pack_time_s": 0.0}
+    unit = float(np.median(r))
+    reg = PithRegion(region.a / unit, region.b / unit, region.inset / unit, region.length / unit,
+                     centre_bound=region.centre_bound)
+    r_free = r / unit
+    n_fixed = len(fixed_radius)
+    fixed_x = np.asarray(fixed_position, dtype=np.float64).reshape(-1, 3) / unit
+    fixed_r = np.asarray(fixed_radius, dtype=np.float64) / unit
+    movable = np.concatenate([np.zeros(n_fixed, bool), np.ones(n, bool)])
+    r_all = np.concatenate([fixed_r, r_free])
+
+    solid = float(_sphere_volume(r_free).sum())
+    free_volume = reg.volume_m3
+    s = min(1.0, (start_fraction * free_volume / solid) ** (1.0 / 3.0)) if solid > 0 else 1.0
+    start = reg if start_inset is None else PithRegion(reg.a, reg.b, start_inset / unit, reg.length)
+    x_free = start.sample(rng, s * r_free)
+    x = np.concatenate([fixed_x, x_free])
+    v = np.zeros_like(x)
+    skin = 0.4 * float(r_free.min())
+    r_max = float(r_free.max())
+
+    fire = _Fire(dt_max=0.5)
+    pairs = x_ref = None
+    s_ref = s
+    imbalance = math.inf
+    rebuilds = 0
+    last_growth = 0
+    it = 0
+    for it in range(1, max_iterations + 1):
+        rs = r_all.copy()
+        rs[n_fixed:] *= s
+        if pairs is None or (
+            2.0 * float(np.sqrt(np.max(np.einsum("ij,ij->i", x - x_ref, x - x_ref))))
+            + 2.0 * r_max * (s - s_ref) > skin
+        ):
+            cand = pairs_within(x, rs, 1.0, skin, sort=False)
+            cand = cand[movable[cand[:, 0]] | movable[cand[:, 1]]]
+            pairs = _PairList(cand, r_all, len(r_all))
+            pi, pj = cand[:, 0], cand[:, 1]
+            x_ref = x.copy()
+            s_ref = s
+            rebuilds += 1
+        f, delta, fmag = _hertz_forces(pairs.b, pairs.bt, pi, pj, x, rs, movable)
+        f_wall, wall_mag = _soft_boundary(reg, x[n_fixed:], s * r_free)
+        f[n_fixed:] += f_wall
+        touching = fmag > 0.0
+        mean_contact = float(np.concatenate([fmag[touching], wall_mag]).mean()) if np.any(touching) else 0.0
+        net = float(np.sqrt(np.max(np.einsum("ij,ij->i", f, f)))) if n else 0.0
+        imbalance = net / mean_contact if mean_contact > 0.0 else 0.0
+        if delta.size and float(np.max(delta / np.minimum(rs[pi], rs[pj]))) < overlap_free:
+            imbalance = 0.0   # a few contacts at round-off overlap: nothing to balance
+        if s >= 1.0:
+            if imbalance <= final_balance:
+                break
+        elif imbalance <= growth_balance or it - last_growth >= growth_patience:
+            # past jamming the balance comes ever slower: grow on after a while
+            # anyway (a slow, steady compression); the final quench balances it
+            s = min(1.0, s * (1.0 + growth))
+            last_growth = it
+
+        v = fire.advance(x, v, f)
+        x[:n_fixed] = fixed_x
+        v[:n_fixed] = 0.0
+        if progress is not None and it % 500 == 0:
+            progress(it, s, imbalance)
+    if s < 1.0:
+        raise PackingFailed(
+            f"the pith grew only to {s:.4f} of its radii in {max_iterations} iterations "
+            f"(force imbalance {imbalance:.3g} of the mean contact force)", imbalance, it)
+    return x[n_fixed:] * unit, {
+        "iterations": it,
+        "neighbour_rebuilds": rebuilds,
+        "pack_time_s": time.perf_counter() - t0,
+        "force_imbalance": float(imbalance),
     }

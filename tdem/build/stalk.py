@@ -33,12 +33,23 @@ ellipse), spaced at equal *arc length* along that curve, the i-th at arc
 length i P / n clockwise from the top (0, b - r3), P the curve's length.
 For a circle this is equation (3).
 
-Pith (bimodal random filling). The space inside the cortex: points farther
-than 2 r3 from the stalk surface (for a circle, the cylinder of radius
-r2 - r3), over the full length. It is filled with two truncated-normal
-radius modes to ``target_solid_fraction`` of its volume with overlaps under
-``overlap_tolerance`` (see :mod:`tdem.build.pith`). Because the region ends
-where the cortex spheres end, no pith sphere touches the cortex.
+Pith (bimodal random filling). Two truncated-normal radius modes, in the
+amount of ``target_filling_rate`` x the stalk cylinder's volume (the
+paper's "filling rate", 43.3 %), or else ``target_solid_fraction`` x the
+cylinder inside the cortex (radius r2 - r3). With ``count`` on both modes
+the builder draws exactly those numbers and scales every radius by one
+factor so the volume is the target (``pith_radius_scale`` in the info).
+Two packings (see :mod:`tdem.build.pith`):
+
+- ``packing = "overlap_free"``: inside the cortex (points farther than
+  2 r3 from the surface), overlaps under ``overlap_tolerance``; no pith
+  sphere touches the cortex, and random packings jam near 0.6 there.
+- ``packing = "compressed"`` (the paper's): the pith may fill up to the
+  cortex ring's centre line, into the pockets between the cortex spheres,
+  and is grown among the fixed cortex spheres under Hertz relaxation,
+  past jamming if the target asks for it (the spheres then overlap and
+  the pith is pre-loaded when the bonds form). ``into_cortex = false``
+  keeps it inside the cortex as above.
 
 Coordinates. The stalk is built with its axis along local z in [0, length]
 and its section centred on the axis, then mapped to global coordinates by a
@@ -67,7 +78,9 @@ from tdem.build.pith import (
     PithRegion,
     draw_bimodal_radii,
     ellipse_perimeter,
+    pack_compressed,
     pack_region,
+    truncated_normal,
 )
 from tdem.errors import SceneError
 from tdem.scene.schema import StalkBody
@@ -181,6 +194,12 @@ def _validate(body: StalkBody) -> None:
                 f"{_where('axes')}: the ellipse is too flat for the cortex (its sharpest curvature radius "
                 f"is {rc * 1e3:.4g} mm, below the cortex plus a pith sphere); use rounder axes"
             )
+    if _into_cortex(body) and body.packing != "compressed":
+        raise SceneError(f"{_where('pith.into_cortex')}: a pith that reaches into the cortex is built by "
+                         "packing = \"compressed\" only; set that too, or remove into_cortex")
+    if body.packing == "compressed" and a != b:
+        raise SceneError(f"{_where('pith.packing')}: the compressed pith is built for circular sections only; "
+                         "give diameter instead of axes, or use packing = \"overlap_free\"")
     if not 0.0 < body.target_solid_fraction < 1.0:
         raise SceneError(f"{_where('target_solid_fraction')}: must lie in (0, 1)")
     if not body.overlap_tolerance > 0.0:
@@ -202,7 +221,37 @@ def _key_inputs(body: StalkBody, seed: int) -> dict:
         "fraction_by": body.fraction_by,
         "target_solid_fraction": float(body.target_solid_fraction),
         "overlap_tolerance": float(body.overlap_tolerance),
+        "target_filling_rate": body.target_filling_rate,
+        "packing": body.packing,
+        "into_cortex": _into_cortex(body),
+        "counts": [body.small.count, body.large.count],
     }
+
+
+def packing_key(body: StalkBody, seed: int) -> str:
+    """The cache key of this body's packing for ``seed`` (without building it)."""
+    return cache_key(_key_inputs(body, seed))
+
+
+def _draw_counted(rng, body: StalkBody):
+    """Exactly ``count`` radii of each mode, in random order, with their mode index."""
+    parts_r, parts_m = [], []
+    for k, m in enumerate((body.small, body.large)):
+        parts_r.append(truncated_normal(rng, m.mean_radius_m, m.sd_radius_m, int(m.count)))
+        parts_m.append(np.full(int(m.count), k + 1, dtype=np.int8))
+    radii, mode = np.concatenate(parts_r), np.concatenate(parts_m)
+    order = rng.permutation(len(radii))
+    return radii[order], mode[order]
+
+
+def _into_cortex(body: StalkBody) -> bool:
+    return body.packing == "compressed" if body.into_cortex is None else bool(body.into_cortex)
+
+
+def _target_pith_volume(body: StalkBody, a: float, b: float, inner: PithRegion) -> float:
+    if body.target_filling_rate is not None:
+        return float(body.target_filling_rate) * math.pi * a * b * float(body.length_m)
+    return float(body.target_solid_fraction) * inner.volume_m3
 
 
 def _build_local(body: StalkBody, seed: int, progress=None):
@@ -222,21 +271,38 @@ def _build_local(body: StalkBody, seed: int, progress=None):
     cortex[:, 2] = np.repeat(z_rings, n)
 
     rng = np.random.default_rng(int(seed))
-    region = PithRegion(a, b, 2.0 * r3, length)
+    inner = PithRegion(a, b, 2.0 * r3, length)
     modes = [
         (body.small.mean_radius_m, body.small.sd_radius_m, body.small.fraction),
         (body.large.mean_radius_m, body.large.sd_radius_m, body.large.fraction),
     ]
-    target_volume = body.target_solid_fraction * region.volume_m3
-    pith_r, pith_mode = draw_bimodal_radii(rng, modes, body.fraction_by, target_volume)
+    target_volume = _target_pith_volume(body, a, b, inner)
+    radius_scale = 1.0
+    if body.small.count is not None:
+        pith_r, pith_mode = _draw_counted(rng, body)
+        # the counts and the volume are both the paper's, the radii give way
+        radius_scale = float((target_volume / (4.0 / 3.0 * math.pi * np.sum(pith_r**3))) ** (1.0 / 3.0))
+        pith_r = pith_r * radius_scale
+    else:
+        pith_r, pith_mode = draw_bimodal_radii(rng, modes, body.fraction_by, target_volume)
+    what = ("target_filling_rate" if body.target_filling_rate is not None else "target_solid_fraction")
     try:
-        pith_x, stats = pack_region(region, pith_r, rng, float(body.overlap_tolerance), progress=progress)
+        if body.packing == "compressed":
+            # into the cortex: each pith sphere stays inside the cortex ring's centre
+            # line, so the pith reaches into the pockets between the cortex spheres and
+            # presses on them; it starts inside the cortex
+            region = PithRegion(a, b, r3, length) if _into_cortex(body) else inner
+            pith_x, stats = pack_compressed(region, pith_r, rng, cortex, np.full(len(cortex), r3),
+                                            start_inset=2.0 * r3, progress=progress)
+        else:
+            region = inner
+            pith_x, stats = pack_region(region, pith_r, rng, float(body.overlap_tolerance), progress=progress)
     except PackingFailed as err:
         raise SceneError(
-            f"{_where('target_solid_fraction')}: cannot pack {len(pith_r)} pith spheres to a solid "
-            f"fraction of {body.target_solid_fraction:g} with overlaps under overlap_tolerance = "
-            f"{body.overlap_tolerance:g} of the smaller radius ({err}); lower target_solid_fraction "
-            f"(random packings of two sizes jam near 0.6, less in a narrow pith) or raise overlap_tolerance"
+            f"{_where(what)}: cannot pack {len(pith_r)} pith spheres to {what} = "
+            f"{getattr(body, what):g} with packing = {body.packing!r} ({err}); "
+            + (f"lower {what}, or use packing = \"compressed\" (the spheres may then overlap)"
+               if body.packing != "compressed" else f"lower {what} or use larger pith spheres")
         ) from None
 
     position = np.concatenate([cortex, pith_x])
@@ -246,7 +312,12 @@ def _build_local(body: StalkBody, seed: int, progress=None):
     )
     mode = np.concatenate([np.full(len(cortex), MODE_CORTEX, np.int8), pith_mode.astype(np.int8)])
 
-    info = _geometry_info(body, position, radius, region_id, mode, region, a, b, r3, n_rings)
+    info = _geometry_info(body, position, radius, region_id, mode, inner, a, b, r3, n_rings)
+    info["packing"] = body.packing
+    info["pith_into_cortex"] = _into_cortex(body)
+    info["pith_radius_scale"] = radius_scale
+    if "force_imbalance" in stats:
+        info["pack_force_imbalance"] = float(stats["force_imbalance"])
     info["pack_iterations"] = int(stats.get("iterations", 0))
     info["pack_neighbour_rebuilds"] = int(stats.get("neighbour_rebuilds", 0))
     info["packing_time_s"] = time.perf_counter() - t0
@@ -278,6 +349,7 @@ def _geometry_info(body, position, radius, region_id, mode, region, a, b, r3, n_
         "n_pith_large": int(np.count_nonzero(mode == MODE_LARGE)),
         "n_particles": int(len(radius)),
         "n_cortex_rings": int(n_rings),
+        "length_m": float(body.length_m),
         "cortex_radius_m": float(r3),
         "cortex_ring_radius_m": float(a - r3) if a == b else None,
         "touching_cortex_radius_m": touching_cortex_radius(a, n_ring) if a == b else None,
@@ -288,11 +360,15 @@ def _geometry_info(body, position, radius, region_id, mode, region, a, b, r3, n_
         "pith_solid_fraction": float(volume[pith].sum() / region.volume_m3),
         "stalk_volume_m3": float(math.pi * a * b * body.length_m),
         "stalk_solid_fraction": float(volume.sum() / (math.pi * a * b * body.length_m)),
+        # the paper's "filling rate" (43.3 %): pith solid over the whole stalk cylinder
+        "filling_rate": float(volume[pith].sum() / (math.pi * a * b * body.length_m)),
         "pith_number_fraction_small": float(np.mean(mode[pith] == MODE_SMALL)) if pith.any() else 0.0,
         "pith_volume_fraction_small": (
             float(volume[pith & (mode == MODE_SMALL)].sum() / volume[pith].sum()) if pith.any() else 0.0
         ),
         "max_initial_overlap_m": _max(overlap),
+        "mean_initial_overlap_m": float(overlap[overlap > 0].mean()) if np.any(overlap > 0) else 0.0,
+        "n_overlapping_pairs": int(np.count_nonzero(overlap > 0)),
         "max_initial_overlap_ratio": _max(ratio),
         "max_pith_overlap_m": _max(overlap[touches_pith]),
         "max_pith_overlap_ratio": _max(ratio[touches_pith]),

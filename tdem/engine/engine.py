@@ -104,7 +104,9 @@ class Engine:
         for name in ("e_star", "g_star", "beta", "mu_s", "mu_r"):
             getattr(s, name).from_numpy(np.stack([st.material_tables[name] for st in sets]).astype(f))
         s.gravity.from_numpy(np.array([st.scene.simulation.gravity_m_per_s2 for st in sets], f).reshape(self.R, 3))
-        s.local_damping.from_numpy(np.array([st.scene.simulation.local_damping for st in sets], f))
+        s.local_damping.from_numpy(np.array([st.scene.simulation.settle_local_damping
+                                             if st.scene.simulation.settle_time_s > 0.0
+                                             else st.scene.simulation.local_damping for st in sets], f))
         s.skin.from_numpy(np.array([st.skin_m for st in sets], f))
         s.cell_size.from_numpy(np.array([st.cell_size_m for st in sets], f))
         s.origin.from_numpy(np.array([st.origin_m for st in sets], f).reshape(self.R, 3))
@@ -116,14 +118,28 @@ class Engine:
         wv = np.zeros((self.R * W, 3))
         wmat = np.zeros(self.R * W, np.int32)
         for r, st in enumerate(sets):
+            settling = st.scene.simulation.settle_time_s > 0.0
             for k, w in enumerate(st.scene.walls):
-                wp[r * W + k], wn[r * W + k], wv[r * W + k] = w.point_m, w.normal, w.velocity_m_per_s
+                wp[r * W + k], wn[r * W + k] = w.point_m, w.normal
+                wv[r * W + k] = (0.0, 0.0, 0.0) if settling else w.velocity_m_per_s
                 wmat[r * W + k] = st.scene.material_index(w.material)
         s.wp.from_numpy(wp.astype(f))
         s.wn.from_numpy(wn.astype(f))
         s.wv.from_numpy(wv.astype(f))
         s.wmat.from_numpy(wmat)
         s.n_bonds[None] = 0
+
+    def end_settling(self, replica: int):
+        """The replica's walls take their velocities and its local damping its test value."""
+        s, f = self.s, self.fdtype
+        st = self.setups[replica]
+        wv = s.wv.to_numpy()
+        for k, w in enumerate(st.scene.walls):
+            wv[replica * s.W + k] = w.velocity_m_per_s
+        s.wv.from_numpy(wv.astype(f))
+        damping = s.local_damping.to_numpy()
+        damping[replica] = st.scene.simulation.local_damping
+        s.local_damping.from_numpy(damping.astype(f))
 
     def upload_bonds(self, pairs_per_replica: Sequence[np.ndarray]):
         """Form the bonds of every replica (pairs in each replica's own particle numbering)."""

@@ -62,7 +62,10 @@ class Ensemble:
         live = self.live
         if not live:
             return 0
-        n = int(min([n] + [self.members[r]._end_step - self.members[r].steps for r in live]))
+        n = int(min([n] + [self.members[r]._end_step - self.members[r].steps for r in live]
+                    # stop exactly where a member's settling ends, as a Simulation does on its own
+                    + [self.members[r].settle_steps - self.members[r].steps for r in live
+                       if not self.members[r]._settled]))
         if n <= 0:
             return 0
         self.engine.advance(n)
@@ -70,6 +73,9 @@ class Ensemble:
             m = self.members[r]
             m.steps += n
             m.time_s = m.steps * m.dt_s
+            if not m._settled and m.steps >= m.settle_steps:
+                self.engine.end_settling(r)
+                m._settled = True
             self._check(r)
         return n
 

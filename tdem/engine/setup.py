@@ -64,6 +64,7 @@ def prepare(scene: Scene, assembly=None) -> ReplicaSetup:
     bond_capacity = 0
     if scene.bond is not None:
         if scene.bond.formation_time_s <= 0.0:
+            scene = resolve_bonding_range(scene, a, a.position)
             pairs = find_bond_pairs(scene, a, a.position)
             bond_capacity = len(pairs)
         else:
@@ -80,6 +81,29 @@ def prepare(scene: Scene, assembly=None) -> ReplicaSetup:
         origin_m=a.position.min(axis=0) - 2 * cell,
         reach=np.maximum(1, np.ceil((2 * r + skin) / cell)).astype(np.int32),
         pair_capacity=max(16, cfg.max_neighbours * n), hash_size=next_pow2(2 * n))
+
+
+def resolve_bonding_range(scene: Scene, assembly, position) -> Scene:
+    """The scene with ``bond.contact_radius_factor`` chosen for ``target_bonds_per_particle``.
+
+    Unchanged when no target is given or the bonds are listed explicitly.
+    The factor is chosen on the positions at formation, so the target holds
+    for the packing that is bonded.
+    """
+    import dataclasses
+
+    from tdem.build.bonds import contact_radius_factor_for
+
+    b = scene.bond
+    if b is None or b.target_bonds_per_particle is None or assembly.bonds is not None:
+        return scene
+    try:
+        factor = contact_radius_factor_for(position, assembly.radius, b.target_bonds_per_particle)
+    except ValueError as err:
+        raise SceneError(f"{scene.source_path or 'scene'}: bond.target_bonds_per_particle = "
+                         f"{b.target_bonds_per_particle:g} cannot be reached ({err}); lower it or give "
+                         f"contact_radius_factor instead") from None
+    return dataclasses.replace(scene, bond=dataclasses.replace(b, contact_radius_factor=factor))
 
 
 def find_bond_pairs(scene: Scene, assembly, position) -> np.ndarray:
@@ -180,3 +204,43 @@ def bond_parameters(scene: Scene, assembly, pairs: np.ndarray) -> dict:
         "damping_ratio": np.full(m, b.damping_ratio),
         "is_cortex": cortex,
     }
+
+
+def initial_contact_state(scene: Scene, assembly) -> dict:
+    """Overlaps and pith pressure of the packing as built, before any step.
+
+    A dense pith is bonded pre-compressed: its Hertz contacts carry load from
+    the start. The pressure is the virial of those normal forces, sum(F d) /
+    (3 V), over the contacts that touch a pith sphere, with V the cylinder
+    that the cortex centres enclose.
+    """
+    r = assembly.radius
+    x = assembly.position
+    from tdem.build.bonds import pairs_within
+
+    pairs = pairs_within(x, r, 1.0, 0.0, sort=False)
+    out = {"n_overlapping_pairs": 0, "mean_initial_overlap_m": 0.0, "max_initial_overlap_m": 0.0,
+           "mean_initial_overlap_ratio": 0.0, "pith_pressure_Pa": None}
+    if not len(pairs):
+        return out
+    i, j = pairs[:, 0], pairs[:, 1]
+    d = np.linalg.norm(x[j] - x[i], axis=1)
+    delta = r[i] + r[j] - d
+    keep = delta > 0.0
+    i, j, d, delta = i[keep], j[keep], d[keep], delta[keep]
+    if not len(i):
+        return out
+    out.update(n_overlapping_pairs=int(len(i)), mean_initial_overlap_m=float(delta.mean()),
+               max_initial_overlap_m=float(delta.max()),
+               mean_initial_overlap_ratio=float(np.mean(delta / np.minimum(r[i], r[j]))))
+    stalk = assembly.info.get("stalk")
+    if stalk and stalk.get("pith_semi_axes_m"):
+        e_star = material_tables(scene)["e_star"][assembly.material[i], assembly.material[j]]
+        r_star = r[i] * r[j] / (r[i] + r[j])
+        force = (4.0 / 3.0) * e_star * np.sqrt(r_star) * delta**1.5
+        pith = (assembly.region[i] == 2) | (assembly.region[j] == 2)
+        (a, b), r3 = stalk["pith_semi_axes_m"], stalk["cortex_radius_m"]
+        volume = math.pi * (a + r3) * (b + r3) * stalk["length_m"] if "length_m" in stalk else None
+        if volume:
+            out["pith_pressure_Pa"] = float(np.sum(force[pith] * d[pith]) / (3.0 * volume))
+    return out

@@ -67,6 +67,8 @@ class Simulation:
         self.engine = engine
         self.replica = r = replica
         st = engine.setups[r]
+        # the set-up's scene: the same, with the bonding range resolved when a count was asked for
+        self.scene = st.scene
         self.assembly = st.assembly
         self.arch = engine.arch
         self._fdtype = engine.fdtype
@@ -86,6 +88,8 @@ class Simulation:
         self.time_s = 0.0
         self.serial = engine.serial
         self._loading = next((k for k, w in enumerate(scene.walls) if w.role == "loading"), None)
+        self.settle_steps = int(math.ceil(scene.simulation.settle_time_s / self.dt_s - 1e-9))
+        self._settled = self.settle_steps == 0
         self._end_step = self._last_step()
         if engine.R == 1:   # an ensemble retires a member that overflows and runs the others
             self._check_overflow()
@@ -130,7 +134,7 @@ class Simulation:
             w = self.scene.walls[self._loading]
             speed = float(np.linalg.norm(w.velocity_m_per_s))
             if w.stop_displacement_m is not None and speed > 0.0:
-                last = min(last, math.ceil(w.stop_displacement_m / (speed * self.dt_s) - 1e-9))
+                last = min(last, self.settle_steps + math.ceil(w.stop_displacement_m / (speed * self.dt_s) - 1e-9))
         return last
 
     @property
@@ -153,15 +157,23 @@ class Simulation:
             if pending_bonds:
                 # stop exactly at the formation step
                 chunk = max(1, min(chunk, math.ceil(bond.formation_time_s / dt - 1e-9) - self.steps))
+            if not self._settled:
+                chunk = max(1, min(chunk, self.settle_steps - self.steps))
             self.engine.advance(chunk)
             done += chunk
             self.steps += chunk
             self.time_s = self.steps * dt
             self._check_overflow()
+            if not self._settled and self.steps >= self.settle_steps:
+                self.engine.end_settling(self.replica)
+                self._settled = True
             if pending_bonds and self.time_s >= bond.formation_time_s - 1e-12:
-                from tdem.engine.setup import find_bond_pairs
+                from tdem.engine.setup import find_bond_pairs, resolve_bonding_range
 
-                self.engine.upload_bonds([find_bond_pairs(self.scene, self.assembly, self.positions_m())])
+                x = self.positions_m()
+                self.scene = resolve_bonding_range(self.scene, self.assembly, x)
+                self.engine.setups[self.replica].scene = self.scene
+                self.engine.upload_bonds([find_bond_pairs(self.scene, self.assembly, x)])
                 self._bonds_formed = True
         return done
 

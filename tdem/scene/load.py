@@ -160,6 +160,8 @@ SIMULATION = Table({
     "threads": I("threads", AT_LEAST_ONE),
     "serial_below_particles": I("serial_below_particles", NON_NEGATIVE),
     "local_damping": Q("local_damping", "dimensionless", BELOW_ONE),
+    "settle_time": Q("settle_time_s", "s", NON_NEGATIVE),
+    "settle_local_damping": Q("settle_local_damping", "dimensionless", BELOW_ONE),
 }, "[simulation]")
 
 MATERIAL = Table({
@@ -190,11 +192,15 @@ PITH_MODE = Table({
     "mean_radius": Q("mean_radius_m", "m", POSITIVE),
     "sd": Q("sd_radius_m", "m", NON_NEGATIVE),
     "fraction": Q("fraction", "dimensionless", FRACTION_CLOSED),
+    "count": I("count", AT_LEAST_ONE),
 })
 
 PITH = Table({
     "fraction_by": C("fraction_by", "number", "volume"),
     "target_solid_fraction": Q("target_solid_fraction", "dimensionless", SOLID_FRACTION),
+    "target_filling_rate": Q("target_filling_rate", "dimensionless", FRACTION_OPEN),
+    "packing": C("packing", "overlap_free", "compressed"),
+    "into_cortex": B("into_cortex"),
     "small": PITH_MODE,
     "large": PITH_MODE,
 }, "[bodies.pith]")
@@ -226,6 +232,7 @@ BOND = Table({
     "disk_radius": Q("disk_radius_m", "m", POSITIVE),
     "disk_radius_scale": Q("disk_radius_scale", "dimensionless", POSITIVE),
     "contact_radius_factor": Q("contact_radius_factor", "dimensionless", AT_LEAST_ONE),
+    "target_bonds_per_particle": Q("target_bonds_per_particle", "dimensionless", POSITIVE),
     "formation_time": Q("formation_time_s", "s", NON_NEGATIVE),
     "break_on_separation": B("break_on_separation"),
     "separation_factor": Q("separation_factor", "dimensionless", AT_LEAST_ONE),
@@ -816,6 +823,14 @@ def _build_stalk(raw: dict, path: str, ctx: _Context) -> StalkBody:
     pith_path = _join(path, "pith")
     if "pith" in values:
         pith = _read_table(values["pith"], PITH, pith_path, ctx)
+        if "target_filling_rate" in pith and "target_solid_fraction" in pith:
+            raise ctx.fail(pith_path, "give target_solid_fraction (of the cylinder inside the cortex) or "
+                                      "target_filling_rate (of the whole stalk, the paper's measure), not both")
+        counted = [m for m in ("small", "large") if isinstance(pith.get(m), dict) and "count" in pith[m]]
+        if len(counted) == 1:
+            other = "large" if counted[0] == "small" else "small"
+            raise ctx.fail(_join(pith_path, f"{other}.count"), "is missing: give count for both pith modes "
+                                                                "or for neither")
         fields.update(_fields(pith, PITH))
         for mode_name in ("small", "large"):
             if mode_name in pith:
@@ -825,6 +840,7 @@ def _build_stalk(raw: dict, path: str, ctx: _Context) -> StalkBody:
                     mean_radius_m=mode_values.get("mean_radius", default.mean_radius_m),
                     sd_radius_m=mode_values.get("sd", default.sd_radius_m),
                     fraction=mode_values.get("fraction", default.fraction),
+                    count=mode_values.get("count", default.count),
                 )
                 fields[mode_name] = mode
     stalk = StalkBody(**fields)
@@ -1078,6 +1094,9 @@ def scene_from_document(document: dict, source_path: Optional[str] = None,
         if ("disk_radius" in values) == ("disk_radius_scale" in values):
             raise ctx.fail("bond", "give exactly one of disk_radius (fixed, e.g. \"0.78 mm\") or "
                                    "disk_radius_scale (times the smaller radius)")
+        if "contact_radius_factor" in values and "target_bonds_per_particle" in values:
+            raise ctx.fail("bond", "give contact_radius_factor (the bonding range) or target_bonds_per_particle "
+                                   "(B/N, the range is then chosen on the packing), not both; remove one")
         if "separation_factor" in values and not values.get("break_on_separation", False):
             raise ctx.fail("bond.separation_factor", "has no effect without break_on_separation = true; "
                                                      "set that too, or remove separation_factor")

@@ -39,6 +39,10 @@ class SimulationConfig:
     serial_below_particles: Optional[int] = None
     # PFC-style local damping coefficient (0 = off); for quasi-static loading only
     local_damping: float = 0.0
+    # the specimen rests this long after the bonds form, every wall held still and the
+    # local damping at settle_local_damping, before the walls start to move (0 = off)
+    settle_time_s: float = 0.0
+    settle_local_damping: float = 0.7
 
 
 @dataclass(frozen=True)
@@ -84,6 +88,8 @@ class PithMode:
     sd_radius_m: float
     # share of this mode among pith spheres, by number or by solid volume
     fraction: float
+    # exact number of spheres of this mode (both modes or neither); None: from the target volume
+    count: Optional[int] = None
 
 
 @dataclass(frozen=True)
@@ -101,7 +107,17 @@ class StalkBody:
     small: PithMode = PithMode(0.2e-3, 0.025e-3, 0.9)
     large: PithMode = PithMode(0.3e-3, 0.025e-3, 0.1)
     fraction_by: str = "number"          # "number" | "volume"
-    target_solid_fraction: float = 0.58  # of the pith region
+    target_solid_fraction: float = 0.58  # of the cylinder inside the cortex (radius r1 - 2 r3)
+    # the paper's "filling rate": pith solid volume over the whole stalk cylinder; replaces
+    # target_solid_fraction when given
+    target_filling_rate: Optional[float] = None
+    # "overlap_free": the pith stays inside the cortex, overlaps below overlap_tolerance;
+    # "compressed": it fills up to and between the cortex spheres and is grown past
+    # jamming under Hertz relaxation (the paper's dense pith)
+    packing: str = "overlap_free"
+    # pith centres may come up to the cortex ring's centre line, so the pith fills the
+    # pockets between cortex spheres and bonds to them; None: True for "compressed"
+    into_cortex: Optional[bool] = None
     axes_m: Optional[Tuple[float, float]] = None   # elliptical section (2a, 2b)
     center_m: Vec3 = (0.0, 0.0, 0.0)
     axis: str = "x"                      # stalk axis direction: "x" | "y" | "z"
@@ -124,6 +140,9 @@ class BondConfig:
     disk_radius_m: Optional[float] = None        # EDEM Bonding: fixed R_B
     disk_radius_scale: Optional[float] = None    # EDEM Bonding V2: scale x min radius
     contact_radius_factor: float = 1.1
+    # bonds over particles (B/N, the paper's 4.60) to reach at formation; when given, the
+    # contact radius factor is chosen on the packing and contact_radius_factor is not used
+    target_bonds_per_particle: Optional[float] = None
     formation_time_s: float = 0.0
     break_on_separation: bool = False
     # with break_on_separation: a bond ends when the centre distance exceeds this x (r_i + r_j).
