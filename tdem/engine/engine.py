@@ -91,6 +91,7 @@ class Engine:
         s.p_hi.from_numpy(self.p_hi.astype(np.int32))
         s.q_lo.from_numpy(self.q_lo.astype(np.int32))
         s.q_cap.from_numpy(q.astype(np.int32))
+        s.q_rep.from_numpy(np.repeat(np.arange(self.R), q).astype(np.int32))
         s.active.from_numpy(np.ones(self.R, np.int32))
         s.dt.from_numpy(np.array([st.dt_s for st in sets], f))
         s.x.from_numpy(cat([a.position for a in asm]).astype(f))

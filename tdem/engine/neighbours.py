@@ -108,10 +108,6 @@ def save_old_pairs(s: ti.template()):
 @ti.func
 def count_pairs(s: ti.template()):
     for i in range(s.N * s.any_rebuild[None]):
-        if s.flag_rebuild[s.rep[i]] == 1:
-            s.dn_cnt[i] = 0
-            s.dn_fill[i] = 0
-    for i in range(s.N * s.any_rebuild[None]):
         r = s.rep[i]
         if s.flag_rebuild[r] == 1:
             ci = s.cell_of[i]
@@ -128,18 +124,14 @@ def count_pairs(s: ti.template()):
                                 cut = s.r[i] + s.r[j] + s.skin[r]
                                 if (s.x[j] - s.x[i]).norm_sqr() < cut * cut:
                                     cnt += 1
-                                    ti.atomic_add(s.dn_cnt[j], 1)
             s.own_cnt[i] = cnt
     # offsets inside each replica's segment, which starts at q_lo: serial per replica
     for r in range(s.R * s.any_rebuild[None]):
         if s.flag_rebuild[r] == 1:
             run = s.q_lo[r]
-            run_dn = s.q_lo[r]
             for i in range(s.p_lo[r], s.p_hi[r]):
                 s.own_off[i] = run
                 run += s.own_cnt[i]
-                s.dn_off[i] = run_dn
-                run_dn += s.dn_cnt[i]
             need = run - s.q_lo[r]
             s.n_pairs[r] = ti.min(need, s.q_cap[r])
             if need > s.q_cap[r]:
@@ -173,9 +165,39 @@ def fill_pairs(s: ti.template()):
                                         if s.old_j[m] == j:
                                             hist = s.old_hist[m]
                                     s.hist[k] = hist
-                                    slot = ti.atomic_add(s.dn_fill[j], 1)
-                                    s.dn_pair[s.dn_off[j] + slot] = k
                                     k += 1
+    fill_reverse(s)
+
+
+@ti.func
+def fill_reverse(s: ti.template()):
+    """The reverse table dn_off/dn_pair: for each particle, the pair slots it belongs to without owning.
+
+    Built from the filled pair table with one flat loop over the slots, so every
+    atomic sits at the top of a parallel loop. An atomic inside a loop whose trip
+    count differs between threads (the cell search above) lost iterations on
+    lavapipe (Mesa 22.3's software Vulkan): whole pair tables went missing on the
+    GPU code path (docs/gpu.md). The result is the one the search-time count gave:
+    the counts are the same and each particle's slots are sorted.
+    """
+    for j in range(s.N * s.any_rebuild[None]):
+        if s.flag_rebuild[s.rep[j]] == 1:
+            s.dn_cnt[j] = 0
+            s.dn_fill[j] = 0
+    for k in range(s.P * s.any_rebuild[None]):
+        if s.flag_rebuild[s.q_rep[k]] == 1 and k < s.q_lo[s.q_rep[k]] + s.n_pairs[s.q_rep[k]]:
+            ti.atomic_add(s.dn_cnt[s.pair_j[k]], 1)
+    for r in range(s.R * s.any_rebuild[None]):
+        if s.flag_rebuild[r] == 1:
+            run_dn = s.q_lo[r]
+            for i in range(s.p_lo[r], s.p_hi[r]):
+                s.dn_off[i] = run_dn
+                run_dn += s.dn_cnt[i]
+    for k in range(s.P * s.any_rebuild[None]):
+        if s.flag_rebuild[s.q_rep[k]] == 1 and k < s.q_lo[s.q_rep[k]] + s.n_pairs[s.q_rep[k]]:
+            j = s.pair_j[k]
+            slot = ti.atomic_add(s.dn_fill[j], 1)
+            s.dn_pair[s.dn_off[j] + slot] = k
     for j in range(s.N * s.any_rebuild[None]):
         if s.flag_rebuild[s.rep[j]] == 1:
             sort_segment(s.dn_pair, s.dn_off[j], s.dn_off[j] + s.dn_cnt[j])

@@ -87,6 +87,7 @@ class State:
         self.own_cnt = ti.field(ti.i32, N)
         self.own_off = ti.field(ti.i32, N + 1)
         self.pair_j = ti.field(ti.i32, P)
+        self.q_rep = ti.field(ti.i32, P)               # replica of each pair slot
         self.hist = ti.Vector.field(3, float, P)
         self.pair_f = ti.Vector.field(3, float, P)     # force on the owner
         self.pair_ti = ti.Vector.field(3, float, P)    # torque on the owner
