@@ -56,6 +56,7 @@ class State:
         self.kinematic = ti.field(ti.i32, N)   # 1: velocity prescribed, forces ignored
         self.x_ref = ti.Vector.field(3, float, N)  # positions at the last neighbour build
         self.x_c = ti.Vector.field(3, float, N)    # rounding carried by the compensated drift
+        self.x_prev = ti.Vector.field(3, float, N)  # position before the drift (forms the carry)
 
         # material-pair tables, per replica
         self.e_star = ti.field(float, (R, K, K))
@@ -69,6 +70,7 @@ class State:
         self.wn = ti.Vector.field(3, float, R * W)
         self.wv = ti.Vector.field(3, float, R * W)
         self.wp_c = ti.Vector.field(3, float, R * W)   # rounding carried by the compensated drift
+        self.wp_prev = ti.Vector.field(3, float, R * W)  # wall point before the drift (forms the carry)
         self.wmat = ti.field(ti.i32, R * W)
         self.w_touched = ti.field(ti.i32, R * W)
         self.w_touch_point = ti.Vector.field(3, float, R * W)
