@@ -24,3 +24,7 @@ class SimulationAborted(TdemError):
     """A run stopped early (blow-up, interruption); partial outputs are marked incomplete."""
 
     exit_code = 3
+
+
+class BackendError(TdemError):
+    """The chosen backend cannot compile or run the kernels in the chosen precision."""

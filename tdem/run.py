@@ -322,6 +322,8 @@ class Recorder:
                 "particles overlapping at the start")
 
     def finish(self, wall_time_s: float, build_time_s: float, error=None, extra=None) -> dict:
+        from tdem.engine.runtime import backend_of_arch, device_name
+
         sim = self.sim
         scene = sim.scene
         out = self.out
@@ -340,8 +342,9 @@ class Recorder:
             "error": error,
             "scene": str(scene.source_path) if scene.source_path else None,
             "scene_hash": _scene_hash(scene),
-            "backend": "cuda" if sim.arch == "cuda" else "cpu",
+            "backend": backend_of_arch(sim.arch),      # what ran: cpu, cuda or vulkan
             "arch": sim.arch,
+            "device": device_name(),
             "precision": scene.simulation.precision,
             "n_particles": sim.n_particles,
             "n_walls": sim.n_walls,

@@ -428,7 +428,7 @@ def test_unknown_nested_keys(tmp_path, old, new, fragment):
     [
         # wrong types
         ("seed = 1", "seed = 1.5", "simulation.seed", "not a whole number"),
-        ('backend = "cpu"', 'backend = "gpu"', "simulation.backend", 'use one of "cpu", "cuda", "auto"'),
+        ('backend = "cpu"', 'backend = "gpu"', "simulation.backend", 'use one of "cpu", "cuda", "vulkan", "auto"'),
         ('precision = "f64"', 'precision = "f46"', "simulation.precision", 'did you mean "f64"?'),
         ("density = 2800", "density = true", "materials.glass.density", "is a boolean"),
         ('materials = ["glass", "glass"]', 'materials = "glass"', "interactions.0.materials", "pair of names"),

@@ -18,7 +18,7 @@ import numpy as np
 
 from tdem.engine.runtime import ensure_runtime
 from tdem.engine.setup import ReplicaSetup, bond_parameters
-from tdem.errors import SceneError, SimulationAborted
+from tdem.errors import BackendError, SceneError, SimulationAborted
 
 # Measured crossover on 2 CPU threads (docs/benchmarks.md, section 1): the serial
 # many-steps kernel beat the parallel one on packings of 4,913 and 10,648 spheres
@@ -40,6 +40,21 @@ def use_serial_kernel(cfg, replica_particles: int) -> bool:
         return replica_particles < cfg.serial_below_particles
     threads = cfg.threads or os.cpu_count() or 1
     return threads == 1 or replica_particles < SERIAL_BELOW_PARTICLES
+
+
+def compile_failure(scene, arch: str, exc: BaseException) -> str:
+    """One line for a kernel the backend could not compile: backend, precision, Taichi's reason, the fix."""
+    from tdem.engine.runtime import backend_of_arch
+
+    cfg = scene.simulation
+    backend = backend_of_arch(arch)
+    reason = " ".join(str(exc).split())[:300] or type(exc).__name__
+    if cfg.precision == "f64" and backend != "cpu":
+        fix = 'use precision = "f32" or backend = "cpu"'
+    else:
+        fix = 'use backend = "cpu"'
+    return (f"{scene.source_path or 'scene'}: the {backend} backend ({arch}) cannot compile the kernels in "
+            f"{cfg.precision} ({reason}); {fix}")
 
 
 class Engine:
@@ -78,7 +93,7 @@ class Engine:
         if all(st.bond_pairs is not None for st in self.setups):
             self.upload_bonds([st.bond_pairs for st in self.setups])
         self.serial = self.arch in ("x64", "arm64") and use_serial_kernel(cfg, int(n.max()))
-        initialise(s)
+        self._launch(initialise, s)
 
     # ------------------------------------------------------------------ set-up
     def _upload(self, n, q):
@@ -184,11 +199,19 @@ class Engine:
         from tdem.engine.stepper import step_parallel, steps_serial
 
         if self.serial:
-            steps_serial(self.s, int(n))
-        else:
-            for _ in range(int(n)):
+            self._launch(steps_serial, self.s, int(n))
+        elif int(n) > 0:
+            self._launch(step_parallel, self.s)       # the first call compiles
+            for _ in range(int(n) - 1):
                 step_parallel(self.s)
         self.touch()
+
+    def _launch(self, kernel, *args):
+        """Call a kernel; a kernel the backend cannot compile is a one-line error, not a traceback."""
+        try:
+            return kernel(*args)
+        except Exception as exc:   # Taichi's codegen raises RuntimeError or TaichiCompilationError
+            raise BackendError(compile_failure(self.setups[0].scene, self.arch, exc)) from exc
 
     def set_active(self, r: int, active: bool):
         self.s.active[r] = int(bool(active))

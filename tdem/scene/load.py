@@ -145,7 +145,7 @@ def N(field_name, required=False):
 
 
 SIMULATION = Table({
-    "backend": C("backend", "cpu", "cuda", "auto"),
+    "backend": C("backend", "cpu", "cuda", "vulkan", "auto"),
     "precision": C("precision", "f64", "f32"),
     "dt": Q("dt_s", "s", POSITIVE),
     "dt_fraction": Q("dt_fraction", "dimensionless", FRACTION_UPPER),

@@ -17,7 +17,7 @@ Vec3 = Tuple[float, float, float]
 
 @dataclass(frozen=True)
 class SimulationConfig:
-    backend: str = "cpu"                 # "cpu" | "cuda" | "auto"
+    backend: str = "cpu"                 # "cpu" | "cuda" | "vulkan" | "auto" (CUDA, else Vulkan, else CPU)
     precision: str = "f64"               # "f64" | "f32"
     dt_s: Optional[float] = None         # None: dt_fraction x critical step
     dt_fraction: float = 0.2             # of min(Rayleigh step, bond spring step)
