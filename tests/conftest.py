@@ -13,6 +13,14 @@ from tdem.scene.schema import (Interaction, Material, ParticleBody, Scene, Simul
 
 os.environ.setdefault("TDEM_CACHE_DIR", os.path.join(os.path.dirname(__file__), "..", ".tdem-cache"))
 
+# Backend and precision of the scenes built here: the CPU in f64, unless a test process for
+# another runtime (tests/test_vulkan.py runs these checks on Vulkan in f32) sets them
+BACKEND_ENV, PRECISION_ENV = "TDEM_TEST_BACKEND", "TDEM_TEST_PRECISION"
+
+
+def scene_runtime() -> dict:
+    return {"backend": os.environ.get(BACKEND_ENV, "cpu"), "precision": os.environ.get(PRECISION_ENV, "f64")}
+
 
 def material(name="glass", density=2800.0, poisson=0.2, shear_modulus=2.0e10):
     return Material(name, density, poisson, shear_modulus)
@@ -38,7 +46,7 @@ def particle_scene(positions, radii, velocities=None, angular_velocities=None, *
     return Scene(
         simulation=SimulationConfig(dt_s=dt, duration_s=duration, gravity_m_per_s2=tuple(gravity),
                                     dt_fraction=dt_fraction, local_damping=local_damping,
-                                    neighbour_skin_fraction=skin),
+                                    neighbour_skin_fraction=skin, **scene_runtime()),
         materials=tuple(mats), interactions=tuple(interactions), bodies=(body,), walls=tuple(walls),
         bond=bond,
     )

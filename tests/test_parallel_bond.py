@@ -39,7 +39,14 @@ def geometry(rb):
     return area, j, 0.5 * j
 
 
-def test_stretch_gives_kn_area_delta():
+# The four load cases are checks with tolerances, shared with tests/test_vulkan.py, which runs
+# them on Vulkan in f32. Defaults are the CPU f64 ones. ``rel``: the bond state is a sum of
+# 400 increments, each exact but for a few roundings, so f64 gives it to 1e-9 (f32: 400 x a
+# few 2^-24 ~ 1e-4). ``zero``: components that vanish in exact arithmetic, relative to the
+# load, are round-off of single operations (f64 1e-12, f32 a few 1e-7), or in the shear case
+# the second-order turn of the axis (1e-5, whatever the precision); ``gather_zero``: the same
+# for the summed particle forces, exactly zero on the CPU in f64.
+def check_stretch(rel=1e-9, zero=1e-12, gather_zero=0.0):
     cfg = bond()
     sim = pair_sim(cfg)
     u = 1e-3
@@ -48,15 +55,15 @@ def test_stretch_gives_kn_area_delta():
     area, _, _ = geometry(cfg.disk_radius_m)
     delta = u * sim.time_s
     bf = sim.bond_forces()
-    assert bf["f_n"][0] == pytest.approx(cfg.normal_stiffness_per_area_N_per_m3 * area * delta, rel=1e-9)
-    assert np.linalg.norm(bf["f_t"][0]) < 1e-12 * bf["f_n"][0]
+    assert bf["f_n"][0] == pytest.approx(cfg.normal_stiffness_per_area_N_per_m3 * area * delta, rel=rel)
+    assert np.linalg.norm(bf["f_t"][0]) < zero * bf["f_n"][0]
     # the gather puts the pull on both particles, opposite
     f = sim.s.f.to_numpy()
-    np.testing.assert_allclose(f[1], [-bf["f_n"][0], 0, 0], rtol=1e-12)
-    np.testing.assert_allclose(f[0], [bf["f_n"][0], 0, 0], rtol=1e-12)
+    np.testing.assert_allclose(f[1], [-bf["f_n"][0], 0, 0], rtol=zero, atol=gather_zero * bf["f_n"][0])
+    np.testing.assert_allclose(f[0], [bf["f_n"][0], 0, 0], rtol=zero, atol=gather_zero * bf["f_n"][0])
 
 
-def test_shear_gives_kt_area_delta():
+def check_shear(rel=1e-9, zero=1e-5):
     cfg = bond()
     sim = pair_sim(cfg)
     u = 1e-4                                 # total shear 4e-9 m: the axis turns by 2e-6 rad
@@ -66,12 +73,12 @@ def test_shear_gives_kt_area_delta():
     delta = u * sim.time_s
     bf = sim.bond_forces()
     expected = cfg.shear_stiffness_per_area_N_per_m3 * area * delta
-    assert np.linalg.norm(bf["f_t"][0]) == pytest.approx(expected, rel=1e-9)
+    assert np.linalg.norm(bf["f_t"][0]) == pytest.approx(expected, rel=rel)
     assert bf["f_t"][0][1] < 0                # resists the motion of j
-    assert abs(bf["f_n"][0]) < 1e-5 * expected
+    assert abs(bf["f_n"][0]) < zero * expected
 
 
-def test_twist_gives_kt_polar_theta():
+def check_twist(rel=1e-9, zero=1e-12):
     cfg = bond()
     sim = pair_sim(cfg)
     omega = 2.0
@@ -79,11 +86,11 @@ def test_twist_gives_kt_polar_theta():
     sim.step(400)
     _, j, _ = geometry(cfg.disk_radius_m)
     bf = sim.bond_forces()
-    assert bf["m_n"][0] == pytest.approx(-cfg.shear_stiffness_per_area_N_per_m3 * j * omega * sim.time_s, rel=1e-9)
-    assert np.linalg.norm(bf["f_t"][0]) < 1e-12 * abs(bf["m_n"][0]) / R
+    assert bf["m_n"][0] == pytest.approx(-cfg.shear_stiffness_per_area_N_per_m3 * j * omega * sim.time_s, rel=rel)
+    assert np.linalg.norm(bf["f_t"][0]) < zero * abs(bf["m_n"][0]) / R
 
 
-def test_bend_gives_kn_inertia_theta():
+def check_bend(rel=1e-9, zero=1e-9):
     cfg = bond()
     sim = pair_sim(cfg)
     omega = 2.0
@@ -93,8 +100,24 @@ def test_bend_gives_kn_inertia_theta():
     _, _, i_bend = geometry(cfg.disk_radius_m)
     bf = sim.bond_forces()
     expected = -cfg.normal_stiffness_per_area_N_per_m3 * i_bend * omega * sim.time_s
-    np.testing.assert_allclose(bf["m_t"][0], [0, 0, expected], rtol=1e-9, atol=1e-9 * abs(expected))
-    assert np.linalg.norm(bf["f_t"][0]) < 1e-9 * abs(expected) / R
+    np.testing.assert_allclose(bf["m_t"][0], [0, 0, expected], rtol=rel, atol=rel * abs(expected))
+    assert np.linalg.norm(bf["f_t"][0]) < zero * abs(expected) / R
+
+
+def test_stretch_gives_kn_area_delta():
+    check_stretch()
+
+
+def test_shear_gives_kt_area_delta():
+    check_shear()
+
+
+def test_twist_gives_kt_polar_theta():
+    check_twist()
+
+
+def test_bend_gives_kn_inertia_theta():
+    check_bend()
 
 
 def test_rigid_rotation_builds_no_bond_load():
@@ -237,3 +260,35 @@ def test_separation_ratio_tracks_stretch_towards_separation():
     stretch = sim.positions_m()[1, 0] - sim.positions_m()[0, 0] - d0
     assert b.separation_ratio[0] == pytest.approx(stretch / margin, rel=1e-9)
     assert b.failure_ratio[0] == pytest.approx(0.5, abs=0.01)
+
+
+def test_trig_free_spin_matches_cos_sin(taichi_cpu):
+    """The Cayley form that Vulkan f64 uses (no f64 sin/cos in SPIR-V) against cos/sin, in f64."""
+    import taichi as ti
+
+    from tdem.engine.bond import spin_trig_free
+
+    angles = np.concatenate([[0.0], np.geomspace(1e-12, 2e-2, 60)])
+    angles = np.concatenate([angles, -angles[1:]])
+    out = ti.Vector.field(3, ti.f64, (len(angles), 2))
+    ang = ti.field(ti.f64, len(angles))
+    ang.from_numpy(angles)
+    n = np.array([0.36, -0.48, 0.8])                       # unit axis
+    vec = np.cross(n, [1.0, 2.0, 3.0])                      # in the plane normal to it
+
+    @ti.kernel
+    def spin(nx: ti.f64, ny: ti.f64, nz: ti.f64, vx: ti.f64, vy: ti.f64, vz: ti.f64):
+        for k in range(ang.shape[0]):
+            axis = ti.Vector([nx, ny, nz])
+            v = ti.Vector([vx, vy, vz])
+            out[k, 0] = spin_trig_free(v, axis, ang[k])
+            out[k, 1] = v * ti.cos(ang[k]) + axis.cross(v) * ti.sin(ang[k])
+
+    spin(*n, *vec)
+    got = out.to_numpy()
+    size = np.linalg.norm(vec)
+    ulp = np.spacing(size)
+    # same rotation to within a few ulps of the vector's length, at every angle a step can take
+    assert np.abs(got[:, 0] - got[:, 1]).max() <= 4 * ulp
+    # and the length is kept (the Cayley form is orthogonal for any angle)
+    assert np.abs(np.linalg.norm(got[:, 0], axis=1) - size).max() <= 4 * ulp

@@ -21,6 +21,7 @@ zero relative contact-point velocity.
 """
 import taichi as ti
 
+from tdem.engine import runtime
 from tdem.engine.contact import rotate_into_plane
 
 MODE_INTACT = 0
@@ -30,9 +31,39 @@ MODE_SEPARATION = 3
 
 
 @ti.func
+def spin_trig_free(vec, n, angle: float):
+    """Rotate a vector lying in the plane normal to n by angle about n, without trigonometry.
+
+    SPIR-V (Vulkan) has no f64 sin or cos, so there the rotation takes the
+    Cayley (rational) form in t = tan(angle / 2): cos = (1 - t^2) / (1 + t^2),
+    sin = 2 t / (1 + t^2), a rotation that keeps the length exactly for any t.
+    t comes from the Taylor series of tan to the x^7 term: the first term left
+    out, 62 x^9 / 2835, is below f64 round-off of t for |angle| < 2e-2 rad, and
+    a stable step spins a bond by far less (|w| dt ~ 1e-4 rad on the mini
+    stalk). So this is cos/sin within round-off (tests/test_parallel_bond.py).
+    """
+    x = 0.5 * angle
+    x2 = x * x
+    t = x * (1.0 + x2 * (1.0 / 3.0 + x2 * (2.0 / 15.0 + x2 * (17.0 / 315.0))))
+    t2 = t * t
+    inv = 1.0 / (1.0 + t2)
+    return vec * ((1.0 - t2) * inv) + n.cross(vec) * (2.0 * t * inv)
+
+
+@ti.func
 def spin_about(vec, n, angle: float):
-    """Rotate a vector lying in the plane normal to n by angle about n."""
-    return vec * ti.cos(angle) + n.cross(vec) * ti.sin(angle)
+    """Rotate a vector lying in the plane normal to n by angle about n.
+
+    cos/sin wherever the backend has them in the working precision, so CPU
+    and CUDA results stay those of the original form; the trig-free form only
+    on Vulkan in f64 (tdem.engine.runtime.trig_free_spin).
+    """
+    out = vec
+    if ti.static(runtime.trig_free_spin()):
+        out = spin_trig_free(vec, n, angle)
+    else:
+        out = vec * ti.cos(angle) + n.cross(vec) * ti.sin(angle)
+    return out
 
 
 @ti.func
