@@ -1,6 +1,6 @@
 """Step a scene on one backend and print a JSON summary (helper of gpu_check.sh).
 
-    python benchmarks/backend_summary.py SCENE.toml --backend cpu|cuda --steps N
+    python benchmarks/backend_summary.py SCENE.toml --backend cpu|cuda|vulkan [--precision f32|f64] --steps N
 
 The summary (platen force, kinetic energy, intact bonds, contacts, centroid
 and a position checksum) is what gpu_check.sh compares between CPU and CUDA.
@@ -37,7 +37,8 @@ def summary(sim) -> dict:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("scene")
-    p.add_argument("--backend", choices=("cpu", "cuda"), required=True)
+    p.add_argument("--backend", choices=("cpu", "cuda", "vulkan"), required=True)
+    p.add_argument("--precision", choices=("f64", "f32"), default=None, help="default: the scene's")
     p.add_argument("--steps", type=int, default=2000)
     p.add_argument("--out", required=True, metavar="FILE.json")
     args = p.parse_args(argv)
@@ -46,6 +47,8 @@ def main(argv=None) -> int:
     from tdem.scene import load_scene
 
     base = [f'simulation.backend="{args.backend}"']
+    if args.precision:
+        base.append(f'simulation.precision="{args.precision}"')
     scene = load_scene(args.scene, base)
     t0 = time.perf_counter()
     sim = Simulation(scene)
@@ -55,7 +58,9 @@ def main(argv=None) -> int:
     sim.step(args.steps - 1)
     s = summary(sim)
     loop_s = time.perf_counter() - t0
-    out = {"backend": args.backend, "arch": sim.arch, "scene": args.scene, "build_and_compile_s": build_s,
+    from tdem.engine.runtime import device_name
+
+    out = {"backend": args.backend, "arch": sim.arch, "device": device_name(), "scene": args.scene, "build_and_compile_s": build_s,
            "loop_s": loop_s, "steps_per_s": (args.steps - 1) / loop_s, **s}
 
     out["machine"] = common.machine(common.taichi_threads())

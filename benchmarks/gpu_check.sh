@@ -3,10 +3,13 @@
 #
 #   bash benchmarks/gpu_check.sh [OUT_DIR]      (default OUT_DIR: ${OUT:-bench_gpu})
 #
-# 1. scenes/orss_mini.toml, 2000 steps on CPU and on CUDA (both f64): the
+# 1. scenes/orss_mini.toml, 200 steps on CPU and on CUDA (both f64): the
 #    summaries must agree within the tolerances below (the kernels' sums run in
 #    a fixed order on both, so only the last bits of the transcendental
-#    functions differ);
+#    functions differ). Not more steps: the specimen amplifies round-off (one
+#    sphere moved by one ulp changes the platen force by 3 % after 1600 steps,
+#    docs/gpu.md), so after 2000 steps a last-bit difference in cos would fail
+#    any tight bound; after 200 a one-ulp nudge on the CPU moves it by 1e-13;
 # 2. throughput of the paper stalk (scenes/orss_paper.toml, ~28,000 spheres) on
 #    CUDA: benchmarks/run.py --backend cuda --cases paper,coarse;
 # 3. a batched ensemble of 27 replicas (seeds 1..27) of the stalk named by
@@ -32,10 +35,10 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader 2>
 grep -m1 "model name" /proc/cpuinfo
 "$PY" -c "import taichi, tdem; print('taichi', taichi.__version__, 'tdem', tdem.__version__)"
 
-echo "== 1. mini scene: CPU vs CUDA (2000 steps)"
-timeout 50 "$PY" benchmarks/backend_summary.py scenes/orss_mini.toml --backend cpu --steps 2000 \
+echo "== 1. mini scene: CPU vs CUDA (200 steps)"
+timeout 50 "$PY" benchmarks/backend_summary.py scenes/orss_mini.toml --backend cpu --steps 200 \
     --out "$OUT_DIR/mini_cpu.json" > "$OUT_DIR/mini_cpu.log" 2>&1 || { echo "CPU run failed: see $OUT_DIR/mini_cpu.log"; STATUS=1; }
-timeout 80 "$PY" benchmarks/backend_summary.py scenes/orss_mini.toml --backend cuda --steps 2000 \
+timeout 80 "$PY" benchmarks/backend_summary.py scenes/orss_mini.toml --backend cuda --steps 200 \
     --out "$OUT_DIR/mini_cuda.json" > "$OUT_DIR/mini_cuda.log" 2>&1 || { echo "CUDA run failed: see $OUT_DIR/mini_cuda.log"; STATUS=1; }
 "$PY" - "$OUT_DIR" "$FORCE_RTOL" "$POS_ATOL_M" <<'EOF' || STATUS=1
 import json, sys

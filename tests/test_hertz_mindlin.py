@@ -68,8 +68,11 @@ def run_wall_impact(v_normal, v_tangential=0.0, restitution=1.0, friction=0.0, r
     return st, steps_in_contact * dt, np.array(overlaps), t_c, dt
 
 
-@pytest.mark.parametrize("v", [0.2, 2.0])
-def test_elastic_sphere_wall_matches_hertz(v):
+# The elastic impacts are checks shared with tests/test_vulkan.py (Vulkan, f32). Their
+# tolerances are those of the time discretisation (1000 steps per contact: 1 % on the peak
+# overlap and duration, 1e-3 on the energy), far above f32 round-off, so they are the same
+# in both precisions.
+def check_wall_impact(v):
     e_star, _ = reduced_moduli(GLASS, STEEL)
     r = 0.01
     m = mass(r)
@@ -83,7 +86,12 @@ def test_elastic_sphere_wall_matches_hertz(v):
     assert ke_out == pytest.approx(ke_in, rel=1e-3)
 
 
-def test_elastic_sphere_sphere_unequal_radii_matches_hertz():
+@pytest.mark.parametrize("v", [0.2, 2.0])
+def test_elastic_sphere_wall_matches_hertz(v):
+    check_wall_impact(v)
+
+
+def check_sphere_sphere():
     r1, r2 = 0.01, 0.006
     m1, m2 = mass(r1), mass(r2)
     m_star, r_star = m1 * m2 / (m1 + m2), r1 * r2 / (r1 + r2)
@@ -114,6 +122,10 @@ def test_elastic_sphere_sphere_unequal_radii_matches_hertz():
     vel = sim.state()["velocity"]
     ke = 0.5 * m1 * np.sum(vel[0] ** 2) + 0.5 * m2 * np.sum(vel[1] ** 2)
     assert ke == pytest.approx(0.5 * m1 * v1**2 + 0.5 * m2 * v2**2, rel=1e-3)
+
+
+def test_elastic_sphere_sphere_unequal_radii_matches_hertz():
+    check_sphere_sphere()
 
 
 def independent_normal_rebound(e, v_in, m_star, r_star, e_star):
