@@ -12,6 +12,7 @@ else the CPU.
 from __future__ import annotations
 
 import os
+import sys
 
 from tdem.errors import SceneError
 
@@ -38,7 +39,17 @@ def available(backend: str) -> bool:
 
     if backend == "cpu":
         return True
-    return bool(is_arch_supported({"cuda": ti.cuda, "vulkan": ti.vulkan}[backend]))
+    # Taichi's C++ probe prints "RHI Error: ..." to stderr when there is no device; the
+    # caller says it in one line of its own, so the probe's output is dropped
+    sys.stderr.flush()
+    saved = os.dup(2)
+    try:
+        with open(os.devnull, "w") as null:
+            os.dup2(null.fileno(), 2)
+            return bool(is_arch_supported({"cuda": ti.cuda, "vulkan": ti.vulkan}[backend]))
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
 
 
 def ensure_runtime(backend: str = "cpu", precision: str = "f64", threads: int | None = None) -> str:
