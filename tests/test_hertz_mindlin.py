@@ -34,11 +34,12 @@ def hertz_theory(m_star, r_star, e_star, v):
     return delta_max, t_c
 
 
-def run_wall_impact(v_normal, v_tangential=0.0, restitution=1.0, friction=0.0, r=0.01, dt=None, record=False):
+def run_wall_impact(v_normal, v_tangential=0.0, restitution=1.0, friction=0.0, r=0.01, dt=None, record=False,
+                    steps_per_contact=1000):
     e_star, _ = reduced_moduli(GLASS, STEEL)
     m = mass(r)
     _, t_c = hertz_theory(m, r, e_star, v_normal)
-    dt = dt or t_c / 1000.0
+    dt = dt or t_c / steps_per_contact
     gap = 0.2 * v_normal * t_c
     scene = particle_scene([[0.0, 0.0, r + gap]], [r], [[v_tangential, 0.0, -v_normal]], walls=[floor()],
                            restitution=restitution, friction=friction, dt=dt)
@@ -68,15 +69,16 @@ def run_wall_impact(v_normal, v_tangential=0.0, restitution=1.0, friction=0.0, r
     return st, steps_in_contact * dt, np.array(overlaps), t_c, dt
 
 
-# The elastic impacts are checks shared with tests/test_vulkan.py (Vulkan, f32). Their
-# tolerances are those of the time discretisation (1000 steps per contact: 1 % on the peak
-# overlap and duration, 1e-3 on the energy), far above f32 round-off, so they are the same
-# in both precisions.
-def check_wall_impact(v):
+# The elastic impacts are checks shared with tests/test_vulkan.py (Vulkan, f32, 250 steps per
+# contact: lavapipe is slow). Their tolerances are those of the time discretisation (1 % on
+# the peak overlap and the duration, which is counted in whole steps: 0.1 % at 1000 steps per
+# contact, 0.4 % at 250; 1e-3 on the energy, which velocity Verlet keeps to ~(pi / steps)^2),
+# far above f32 round-off, so they are the same in both precisions.
+def check_wall_impact(v, steps_per_contact=1000):
     e_star, _ = reduced_moduli(GLASS, STEEL)
     r = 0.01
     m = mass(r)
-    st, duration, overlaps, t_c, dt = run_wall_impact(v, r=r, record=True)
+    st, duration, overlaps, t_c, dt = run_wall_impact(v, r=r, record=True, steps_per_contact=steps_per_contact)
     delta_max, t_c_theory = hertz_theory(m, r, e_star, v)
     assert overlaps.max() == pytest.approx(delta_max, rel=0.01)
     assert duration == pytest.approx(t_c_theory, rel=0.01)
@@ -91,14 +93,14 @@ def test_elastic_sphere_wall_matches_hertz(v):
     check_wall_impact(v)
 
 
-def check_sphere_sphere():
+def check_sphere_sphere(steps_per_contact=1000):
     r1, r2 = 0.01, 0.006
     m1, m2 = mass(r1), mass(r2)
     m_star, r_star = m1 * m2 / (m1 + m2), r1 * r2 / (r1 + r2)
     e_star, _ = reduced_moduli(GLASS, GLASS)
     v_rel = 0.5
     delta_max, t_c = hertz_theory(m_star, r_star, e_star, v_rel)
-    dt = t_c / 1000.0
+    dt = t_c / steps_per_contact
     gap = 0.1 * v_rel * t_c
     # equal and opposite momenta: the centre of mass stays at rest
     v1 = v_rel * m2 / (m1 + m2)

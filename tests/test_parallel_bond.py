@@ -40,18 +40,18 @@ def geometry(rb):
 
 
 # The four load cases are checks with tolerances, shared with tests/test_vulkan.py, which runs
-# them on Vulkan in f32. Defaults are the CPU f64 ones. ``rel``: the bond state is a sum of
-# 400 increments, each exact but for a few roundings, so f64 gives it to 1e-9 (f32: 400 x a
-# few 2^-24 ~ 1e-4). ``zero``: components that vanish in exact arithmetic, relative to the
+# them on Vulkan in f32 (with fewer steps: lavapipe is slow). Defaults are the CPU f64 ones.
+# ``rel``: the bond state is a sum of ``steps`` increments, each exact but for a few
+# roundings, so f64 gives it to 1e-9 (f32: steps x a few 2^-24). ``zero``: components that vanish in exact arithmetic, relative to the
 # load, are round-off of single operations (f64 1e-12, f32 a few 1e-7), or in the shear case
 # the second-order turn of the axis (1e-5, whatever the precision); ``gather_zero``: the same
 # for the summed particle forces, exactly zero on the CPU in f64.
-def check_stretch(rel=1e-9, zero=1e-12, gather_zero=0.0):
+def check_stretch(steps=400, rel=1e-9, zero=1e-12, gather_zero=0.0):
     cfg = bond()
     sim = pair_sim(cfg)
     u = 1e-3
     sim.set_state(velocity=[[0, 0, 0], [u, 0, 0]])
-    sim.step(400)
+    sim.step(steps)
     area, _, _ = geometry(cfg.disk_radius_m)
     delta = u * sim.time_s
     bf = sim.bond_forces()
@@ -63,12 +63,12 @@ def check_stretch(rel=1e-9, zero=1e-12, gather_zero=0.0):
     np.testing.assert_allclose(f[0], [bf["f_n"][0], 0, 0], rtol=zero, atol=gather_zero * bf["f_n"][0])
 
 
-def check_shear(rel=1e-9, zero=1e-5):
+def check_shear(steps=400, rel=1e-9, zero=1e-5):
     cfg = bond()
     sim = pair_sim(cfg)
     u = 1e-4                                 # total shear 4e-9 m: the axis turns by 2e-6 rad
     sim.set_state(velocity=[[0, 0, 0], [0, u, 0]])
-    sim.step(400)
+    sim.step(steps)
     area, _, _ = geometry(cfg.disk_radius_m)
     delta = u * sim.time_s
     bf = sim.bond_forces()
@@ -78,25 +78,25 @@ def check_shear(rel=1e-9, zero=1e-5):
     assert abs(bf["f_n"][0]) < zero * expected
 
 
-def check_twist(rel=1e-9, zero=1e-12):
+def check_twist(steps=400, rel=1e-9, zero=1e-12):
     cfg = bond()
     sim = pair_sim(cfg)
     omega = 2.0
     sim.set_state(angular_velocity=[[0, 0, 0], [omega, 0, 0]])
-    sim.step(400)
+    sim.step(steps)
     _, j, _ = geometry(cfg.disk_radius_m)
     bf = sim.bond_forces()
     assert bf["m_n"][0] == pytest.approx(-cfg.shear_stiffness_per_area_N_per_m3 * j * omega * sim.time_s, rel=rel)
     assert np.linalg.norm(bf["f_t"][0]) < zero * abs(bf["m_n"][0]) / R
 
 
-def check_bend(rel=1e-9, zero=1e-9):
+def check_bend(steps=400, rel=1e-9, zero=1e-9):
     cfg = bond()
     sim = pair_sim(cfg)
     omega = 2.0
     # opposite spins of equal spheres: the contact point does not slide
     sim.set_state(angular_velocity=[[0, 0, -omega / 2], [0, 0, omega / 2]])
-    sim.step(400)
+    sim.step(steps)
     _, _, i_bend = geometry(cfg.disk_radius_m)
     bf = sim.bond_forces()
     expected = -cfg.normal_stiffness_per_area_N_per_m3 * i_bend * omega * sim.time_s

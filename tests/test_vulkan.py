@@ -31,9 +31,13 @@ TESTS = Path(__file__).resolve().parent
 ROOT = TESTS.parent
 MINI_STEPS = 300          # the platen has pressed the stalk for ~240 steps (~0.08 mm)
 
-# f32 tolerances of the bond checks (see tests/test_parallel_bond.py): 400 increments of a
-# few roundings of 2^-24 each (rel), and single-operation round-off for vanishing terms (zero)
-F32_REL = 400 * 4 * 2.0**-24
+# lavapipe costs tens of ms per step whatever the size (launch overhead), so the checks take
+# fewer steps than on the CPU: 100 per bond load case, 250 per Hertz contact
+BOND_STEPS = 100
+STEPS_PER_CONTACT = 250
+# f32 tolerances of the bond checks (see tests/test_parallel_bond.py): BOND_STEPS increments of
+# a few roundings of 2^-24 each (rel), single-operation round-off for vanishing terms (zero)
+F32_REL = BOND_STEPS * 4 * 2.0**-24
 F32_ZERO = 8 * 2.0**-24
 
 COMMON = textwrap.dedent("""
@@ -49,10 +53,27 @@ COMMON = textwrap.dedent("""
         sim.step(steps)
         return sim, dict(arch=sim.arch, steps=sim.steps, force_N=sim.loading_force_N(),
                          intact_bonds=sim.n_intact_bonds(), kinetic_energy_J=sim.kinetic_energy_J())
+
+    def rebuild_pair():
+        # Two spheres pressed together (external forces at the Hertz overlap they hold) that
+        # slide on each other at 1 mm/s while both fly at 10 m/s: the flight triggers neighbour
+        # rebuilds while the contact holds a tangential history, which must carry over
+        from conftest import particle_scene
+        r, press = 1e-3, 0.05
+        e_star = 1.0 / (2 * (1 - 0.2**2) / (2 * 2.0e10 * 1.2))
+        delta = (3 * press / (4 * e_star * (r / 2) ** 0.5)) ** (2.0 / 3.0)
+        scene = particle_scene([[0, 0, 0], [0, 0, 2 * r - delta]], [r, r], [[10.0, 0, 0], [10.0, 1e-3, 0]],
+                               friction=10.0)
+        sim = Simulation(scene)
+        sim.set_external_force([[0, 0, press], [0, 0, -press]])
+        sim.step(200)
+        return dict(arch=sim.arch, rebuilds=sim.n_rebuilds, hist=sim.s.hist.to_numpy()[0].tolist(),
+                    force_on_0_N=sim.s.f.to_numpy()[0].tolist())
 """)
 
 CPU_SCRIPT = COMMON + textwrap.dedent("""
     sim, out = mini("cpu", sys.argv[1], {steps})
+    out["rebuild_pair"] = rebuild_pair()
     print(json.dumps(out))
 """)
 
@@ -74,14 +95,15 @@ VULKAN_SCRIPT = COMMON + textwrap.dedent("""
         results[name]["seconds"] = round(time.perf_counter() - t0, 1)
 
     def drift():
-        # tests/test_precision.py, shortened: 1e-11 m steps, 0.01 ulp of the position each;
-        # the plain f32 update does not move at all, the compensated one must
+        # tests/test_precision.py, shortened to 300 steps of 1e-11 m, 0.01 ulp of the position
+        # each: the plain f32 update does not move at all (3.2 ulp short), the compensated one
+        # must land within 1 ulp
         wall = floor(point=(0.0, 0.0, -0.01), velocity=(0.0, 0.0, 1e-4), name="moving")
         scene = particle_scene([[0.0, 0.0, 0.01]], [1e-3], [[0.0, 0.0, 1e-4]], walls=(wall,), dt=1e-7,
                                duration=0.02)
         sim = Simulation(scene)
         assert sim.arch == "vulkan", sim.arch
-        sim.step(2000)
+        sim.step(300)
         t = sim.steps * 1e-7
         ulp = float(np.spacing(np.float32(0.01)))
         z, wz = float(sim.positions_m()[0, 2]), float(sim.wall_points_m()[0, 2])
@@ -89,13 +111,16 @@ VULKAN_SCRIPT = COMMON + textwrap.dedent("""
         assert abs(wz - (-0.01 + 1e-4 * t)) <= ulp, (wz, -0.01 + 1e-4 * t)
 
     check("drift", drift)
-    check("bond_stretch", pb.check_stretch, rel={rel}, zero={zero}, gather_zero={zero})
-    check("bond_shear", pb.check_shear, rel={rel})
-    check("bond_twist", pb.check_twist, rel={rel}, zero={zero})
-    check("bond_bend", pb.check_bend, rel={rel}, zero={zero})
-    check("hertz_wall_0.2", hm.check_wall_impact, 0.2)
-    check("hertz_wall_2.0", hm.check_wall_impact, 2.0)
-    check("hertz_sphere_sphere", hm.check_sphere_sphere)
+    check("bond_stretch", pb.check_stretch, steps={bsteps}, rel={rel}, zero={zero}, gather_zero={zero})
+    check("bond_shear", pb.check_shear, steps={bsteps}, rel={rel})
+    check("bond_twist", pb.check_twist, steps={bsteps}, rel={rel}, zero={zero})
+    check("bond_bend", pb.check_bend, steps={bsteps}, rel={rel}, zero={zero})
+    check("hertz_wall_0.2", hm.check_wall_impact, 0.2, steps_per_contact={spc})
+    check("hertz_wall_2.0", hm.check_wall_impact, 2.0, steps_per_contact={spc})
+    check("hertz_sphere_sphere", hm.check_sphere_sphere, steps_per_contact={spc})
+    t0 = time.perf_counter()
+    results["rebuild_pair"] = rebuild_pair()
+    results["rebuild_pair"]["seconds"] = round(time.perf_counter() - t0, 1)
     t0 = time.perf_counter()
     sim_a, results["mini"] = mini("vulkan", "f32", {steps})
     sim_b, again = mini("vulkan", "f32", {steps})
@@ -133,13 +158,16 @@ def vulkan_device():
 @pytest.fixture(scope="module")
 def runs(vulkan_device):
     fmt = dict(tests=str(TESTS), mini=str(ROOT / "scenes" / "orss_mini.toml"), steps=MINI_STEPS,
-               rel=repr(F32_REL), zero=repr(F32_ZERO))
+               rel=repr(F32_REL), zero=repr(F32_ZERO), bsteps=BOND_STEPS, spc=STEPS_PER_CONTACT)
     env = dict(os.environ, TDEM_TEST_BACKEND="vulkan", TDEM_TEST_PRECISION="f32")
     vk = _python(VULKAN_SCRIPT.format(**fmt), env=env)
-    cpu32 = _python(CPU_SCRIPT.format(**fmt), "f32")
-    cpu64 = _python(CPU_SCRIPT.format(**fmt), "f64")
-    return {"cpu_f32": _result(cpu32, "CPU f32 run", 600), "cpu_f64": _result(cpu64, "CPU f64 run", 600),
-            "vulkan": _result(vk, "Vulkan run", 900), "device": vulkan_device}
+    cpu32 = _python(CPU_SCRIPT.format(**fmt), "f32", env=dict(os.environ, TDEM_TEST_PRECISION="f32"))
+    cpu64 = _python(CPU_SCRIPT.format(**fmt), "f64", env=dict(os.environ, TDEM_TEST_PRECISION="f64"))
+    out = {"cpu_f32": _result(cpu32, "CPU f32 run", 600), "cpu_f64": _result(cpu64, "CPU f64 run", 600),
+           "vulkan": _result(vk, "Vulkan run", 900), "device": vulkan_device}
+    # seconds per Vulkan check (shown with pytest -s)
+    print("\nVulkan checks (s):", {k: v["seconds"] for k, v in out["vulkan"].items() if "seconds" in v})
+    return out
 
 
 @pytest.mark.parametrize("name", ["drift", "bond_stretch", "bond_shear", "bond_twist", "bond_bend",
@@ -165,6 +193,23 @@ def test_vulkan_mini_stalk_agrees_with_cpu(runs):
         assert abs(vk[key] - c32[key]) <= 2 * spread, (key, vk[key], c32[key], c64[key])
     assert abs(vk["intact_bonds"] - c32["intact_bonds"]) <= abs(c64["intact_bonds"] - c32["intact_bonds"]) + 1
     assert c32["force_N"] > 0.01                    # the platen does press the stalk
+
+
+def test_vulkan_carries_contact_history_across_rebuilds(runs):
+    """A sliding contact whose pair flies through neighbour rebuilds: same history as on the CPU.
+
+    The tangential spring oscillates with a period of ~90 steps and the pair rebuilds every
+    ~50: a history dropped or mixed up at a rebuild would change it by its whole size, while
+    f32 rounding moves it by 0.3 % (CPU f32 against f64); Vulkan must stay within twice that.
+    """
+    vk, c32, c64 = (runs[k]["rebuild_pair"] for k in ("vulkan", "cpu_f32", "cpu_f64"))
+    assert vk["arch"] == "vulkan"
+    assert vk["rebuilds"] == c32["rebuilds"] == c64["rebuilds"] >= 3
+    for key, pick in (("hist", slice(None)), ("force_on_0_N", 1)):   # the tangential force is along y
+        a, b, c = (np.atleast_1d(np.array(x[key])[pick]) for x in (vk, c32, c64))
+        assert np.linalg.norm(b) > 0
+        spread = max(np.linalg.norm(c - b), 1e-5 * np.linalg.norm(b))
+        assert np.linalg.norm(a - b) <= 2 * spread, (key, a, b, c)
 
 
 def test_vulkan_repeats_its_own_bits(runs):
