@@ -117,12 +117,17 @@ def files(tmp_path):
 
 
 def check_curve(spec, k, d_r, d_tol=1e-3, f_tol=2e-3):
-    d, f = truth(k, d_r, spec.displacement_mm[-1] + 1e-6)
-    np.testing.assert_allclose(spec.displacement_mm, d, atol=d_tol)
-    np.testing.assert_allclose(spec.force_N, f, atol=f_tol)
+    # first contact by the default trigger, 2 % of the peak force k d_r: on the linear start
+    # F = k d the force crosses it at d_t = 0.02 d_r, the new zero; rows below it are cut
+    d_t = 0.02 * d_r
+    d, f = truth(k, d_r, spec.displacement_mm[-1] + d_t + 1e-6)
+    keep = f >= 0.02 * k * d_r - f_tol
+    np.testing.assert_allclose(spec.displacement_mm, d[keep] - d_t, atol=d_tol)
+    np.testing.assert_allclose(spec.force_N, f[keep], atol=f_tol)
+    assert spec.cut["pre_contact_travel_mm"] == pytest.approx(d_t, abs=d_tol)
     row = m.analyse(spec)
     assert row["rupture_force_N"] == pytest.approx(k * d_r, abs=f_tol)
-    assert row["rupture_displacement_mm"] == pytest.approx(d_r, abs=d_tol)
+    assert row["rupture_displacement_mm"] == pytest.approx(d_r - d_t, abs=d_tol)
     assert row["initial_stiffness_N_per_mm"] == pytest.approx(k, rel=1e-3)
 
 
@@ -130,7 +135,9 @@ def test_generic_csv(files):
     (s,) = m.read_measured([files["generic.csv"]])
     assert s.name == "stalk-A"
     check_curve(s, 17.0, 3.60)
-    np.testing.assert_allclose(s.time_s, s.displacement_mm / SPEED_MM_PER_S, atol=1e-3)
+    # time counts from the first row kept, as displacement does from first contact
+    np.testing.assert_allclose(s.time_s, (s.displacement_mm - s.displacement_mm[0]) / SPEED_MM_PER_S,
+                               atol=1e-3)
 
 
 def test_exponent_side_by_side(files):
@@ -138,7 +145,8 @@ def test_exponent_side_by_side(files):
     assert [s.name for s in specs] == list(SPECIMENS)
     for s in specs:
         k, dr, dmax = SPECIMENS[s.name]
-        assert s.displacement_mm[-1] == pytest.approx(dmax)
+        # from first contact; the 0.1 g force rounding moves the crossing by under 1 um
+        assert s.displacement_mm[-1] == pytest.approx(dmax - 0.02 * dr, abs=1e-3)
         # force exported in gram-force with 0.1 g resolution (about 1e-3 N)
         check_curve(s, k, dr, f_tol=0.6e-3)
 
@@ -174,7 +182,9 @@ def test_frame_correction_recovers_the_specimen(tmp_path):
     (raw,) = m.read_measured([tmp_path / "spec.csv"])
     (cor,) = m.read_measured([tmp_path / "spec.csv"], frame=tmp_path / "frame.csv")
     assert cor.frame_corrected
-    np.testing.assert_allclose(cor.displacement_mm, d, atol=2e-4)
+    # the specimen's own trigger (2 % of 61.2 N) at d_t = 0.072 mm is the zero; rows below cut
+    keep = f >= 0.02 * 61.2
+    np.testing.assert_allclose(cor.displacement_mm, d[keep] - 0.072, atol=2e-4)
     assert initial_stiffness(cor.displacement_mm, cor.force_N) == pytest.approx(17.0, rel=2e-3)
     # uncorrected: springs in series, 1 / (1/17 + 1/400) at low force (quadratic term small)
     assert initial_stiffness(raw.displacement_mm, raw.force_N) == pytest.approx(
@@ -183,7 +193,7 @@ def test_frame_correction_recovers_the_specimen(tmp_path):
 
 def test_frame_extrapolates_above_its_largest_force(tmp_path):
     (tmp_path / "frame.csv").write_text("Deflection (mm),Force (N)\n0,0\n0.05,20\n0.1,40\n")
-    fr = m.read_frame(tmp_path / "frame.csv")
+    fr = m.read_frame(tmp_path / "frame.csv", trigger_N=0.0)
     np.testing.assert_allclose(m.frame_deflection_mm(fr, [-5.0, 20.0, 80.0]), [0.0, 0.05, 0.2])
 
 
@@ -216,7 +226,7 @@ def test_errors_name_file_and_line(tmp_path, text, pieces):
 
 def test_small_backward_noise_is_accepted(tmp_path):
     p = _write(tmp_path, "Distance (mm),Force (N)\n0,0\n1,10\n2,20\n1.998,20.5\n3,30\n")
-    (s,) = m.read_measured([p])
+    (s,) = m.read_measured([p], trigger_N=0.0)
     assert s.force_N.size == 5
 
 
@@ -292,7 +302,8 @@ def test_cli_frame_option(tmp_path):
                  "--out", str(out)]) == 0
     (row,) = json.loads((out / "measured_summary.json").read_text())["specimens"]
     assert row["frame_corrected"]
-    assert row["rupture_displacement_mm"] == pytest.approx(3.60, abs=1e-4)
+    # from first contact: the specimen crosses its trigger (2 % of 61.2 N) at 1.224 / 17 mm
+    assert row["rupture_displacement_mm"] == pytest.approx(3.60 - 1.224 / 17.0, abs=1e-4)
     assert row["initial_stiffness_N_per_mm"] == pytest.approx(17.0, rel=1e-3)
 
 
@@ -301,7 +312,7 @@ def test_unusable_extra_columns_are_skipped(tmp_path):
     # column has no unit and time is optional
     p = _write(tmp_path, "Sample: stalk-B\nTime,Deformation (%),Distance (mm),Force (N)\n"
                          "0,0,0,0\n1,1,0.1,1.7\n2,2,0.2,3.4\n")
-    (s,) = m.read_measured([p])
+    (s,) = m.read_measured([p], trigger_N=0.0)   # no trigger: every row kept
     assert s.name == "stalk-B" and s.time_s is None
     np.testing.assert_allclose(s.displacement_mm, [0, 0.1, 0.2])
 
@@ -310,7 +321,7 @@ def test_units_row_in_parentheses_with_decimal_commas_and_trailing_separator(tmp
     # VectorPro variant: units on their own line in parentheses, rows ending in ';'
     p = _write(tmp_path, "Time;Load;Displacement;\n(s);(gf);(mm);\n0,0;0,0;0,000;\n"
                          "0,6;203,9;0,100;\n1,2;407,9;0,200;\n", "v.txt")
-    (s,) = m.read_measured([p])
+    (s,) = m.read_measured([p], trigger_N=0.0)
     np.testing.assert_allclose(s.force_N, np.array([0.0, 203.9, 407.9]) * G0 / 1000)
     np.testing.assert_allclose(s.displacement_mm, [0.0, 0.1, 0.2])
     np.testing.assert_allclose(s.time_s, [0.0, 0.6, 1.2])

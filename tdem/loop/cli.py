@@ -51,6 +51,9 @@ def _register_measured(subparsers) -> None:
                         "(or bending_summary.json) here; without it only the screen report")
     p.add_argument("--drop-fraction", type=float, default=0.15, metavar="X",
                    help="rupture = first peak after which the force falls by X x peak (default 0.15)")
+    p.add_argument("--trigger", metavar="FORCE",
+                   help="first contact: the force that starts each curve, e.g. '5 g' or '0.05 N' "
+                        "(default: 2 %% of each specimen's peak force)")
     s = p.add_argument_group("summary statistics instead of curves")
     s.add_argument("--rupture-force", metavar="'MEAN +- SD N'")
     s.add_argument("--rupture-displacement", metavar="'MEAN +- SD mm'")
@@ -105,12 +108,37 @@ def run_measured(args) -> int:
     return _run_summary(args, m, summary_files, has_options)
 
 
+def parse_trigger(text, where="--trigger"):
+    """``'5 g'`` -> newtons (None stays None: the default trigger, a share of the peak)."""
+    if text is None:
+        return None
+    from tdem.loop import measured as m
+
+    st = m.parse_stat(text, "force", where)
+    if st.sd is not None or not st.mean >= 0:
+        raise DataError(f"{where} {text!r}: give one non-negative force with its unit, e.g. '5 g'")
+    return st.mean
+
+
+def describe_cut(cut) -> str:
+    """One line: what the loading-branch rule removed from a record."""
+    if not cut:
+        return "nothing cut"
+    return (f"first contact at line {cut['contact_line']} (trigger {cut['trigger_force_N']:.4g} N): "
+            f"{cut['rows_before_contact']} rows and {cut['pre_contact_travel_mm']:.3f} mm of travel "
+            f"before it cut; maximum travel {cut['max_travel_mm']:.3f} mm at line {cut['max_travel_line']}: "
+            f"{cut['rows_after_max_travel']} rows after it cut (return stroke {cut['return_stroke_mm']:.3f} mm)")
+
+
 def _run_curves(args, m, files: List[str]) -> int:
-    specimens = m.read_measured(files, frame=args.frame)
+    specimens = m.read_measured(files, frame=args.frame, trigger_N=parse_trigger(args.trigger))
     rows = [m.analyse(s, drop_fraction=args.drop_fraction) for s in specimens]
     overall = m.overall(rows)
     doc = {"source": "curves", "files": files, "frame_file": args.frame,
-           "drop_fraction": args.drop_fraction, "specimens": rows, "overall": overall}
+           "drop_fraction": args.drop_fraction,
+           "trigger": args.trigger or "2 % of each specimen's peak force",
+           "rupture_rule": "on the curve binned over 200 equal displacement bins of its travel",
+           "specimens": rows, "overall": overall}
 
     width = max(8, *(len(r["name"]) for r in rows))
     print(f"{'specimen':<{width}}  {'peak N':>8}  {'rupture N':>9}  {'rupture mm':>10}  {'k N/mm':>8}")
@@ -118,6 +146,9 @@ def _run_curves(args, m, files: List[str]) -> int:
         print(f"{r['name']:<{width}}  {_fmt(r['peak_force_N']):>8}  {_fmt(r['rupture_force_N']):>9}  "
               f"{_fmt(r['rupture_displacement_mm'], '.3f'):>10}  {_fmt(r['initial_stiffness_N_per_mm']):>8}")
     _print_overall(overall)
+    print("loading branch (displacement from first contact, to the maximum travel):")
+    for r in rows:
+        print(f"  {r['name']}: {describe_cut(r['cut'])}")
     no_rupture = [r["name"] for r in rows if r["rupture_force_N"] is None]
     if no_rupture:
         print(f"no rupture (no fall of {args.drop_fraction:g} x peak) in: {', '.join(no_rupture)}")

@@ -25,16 +25,31 @@ curves (displacement in mm, force in N, time in s). What it understands:
   as gram-force and kilogram-force, as texture analysers label them);
   distance mm, m, cm, um, in; time s, sec, ms, min.
 
-Conventions applied to every curve, in this order: if the displacement falls
-overall (a crosshead *position* logged downwards) it is negated; if the force
-is mostly negative (compression logged negative) it is negated; displacement
-is then measured from the first row. A displacement that runs backwards by
-more than ``max(0.005 mm, 1 % of its range)`` is an error: tdem analyses the
-loading branch only.
+Conventions applied to every curve, in this order (the *loading branch*
+rule):
+
+1. Orientation: if the displacement's largest excursion from the first row
+   is negative (a crosshead *position* logged downwards) it is negated; if
+   the force is mostly negative (compression logged negative) it is negated.
+2. The loading branch ends at the **maximum travel** (the first row of the
+   largest displacement): the hold and return stroke that instruments
+   record after it are cut. Within the branch a displacement that runs
+   backwards by more than ``max(0.005 mm, 1 % of its range)`` is an error.
+3. It starts at **first contact** by the trigger rule of
+   :func:`tdem.measure.curve.contact_zero`: after the last row before the
+   peak force whose force lies below the trigger force (default 2 % of the
+   specimen's peak force, or an absolute force), with displacement zero
+   where the force crosses the trigger. The dwell before the stroke and
+   the pre-contact travel are cut.
+
+What was cut is kept per specimen (:class:`Specimen` ``cut``: rows, travel
+and force at the trigger) and reported by ``tdem measured``.
 
 ``frame``: a run of the machine without a sample (force against machine
-deflection). Each specimen's displacement at force F loses the machine's
-deflection at F (see :func:`frame_deflection_mm`).
+deflection), read by the same rule with its own trigger, so that its
+pre-contact travel is never taken for deflection. Each specimen's
+displacement at force F loses the machine's deflection at F (see
+:func:`frame_deflection_mm`).
 
 Summary statistics (mean +- sd instead of curves) come from a TOML/JSON file
 (:func:`read_summary`) or strings like ``"62.92 +- 8.70 N"``
@@ -52,7 +67,8 @@ from typing import Dict, Iterable, List, Optional, Sequence, Tuple
 import numpy as np
 
 from tdem.errors import DataError
-from tdem.measure.curve import find_rupture, initial_stiffness
+from tdem.measure.curve import (TRIGGER_FRACTION, bin_curve, find_rupture, first_contact,
+                                initial_stiffness)
 
 G0 = 9.80665  # standard gravity, m/s^2: gram-force and kilogram-force
 
@@ -99,8 +115,10 @@ class Specimen:
     displacement_mm: np.ndarray
     force_N: np.ndarray
     time_s: Optional[np.ndarray] = None
-    first_line: int = 0            # file line of the first data row (1-based)
+    first_line: int = 0            # file line of the first row kept (1-based)
     frame_corrected: bool = False
+    cut: Optional[dict] = None     # what the loading-branch rule removed (see _loading_branch)
+    geometry: Optional[dict] = None   # measured geometry given by the user: diameter_mm, axes_mm
 
 
 @dataclass(frozen=True)
@@ -311,46 +329,83 @@ def _specimen_names(tab: _Table, name_row: int, groups: List[List[_Column]]) -> 
             if len(cells) >= 2:
                 found.setdefault(cells[0].strip().rstrip(":=").strip().lower(), cells[1].strip())
         return [next((found[k] for k in _NAME_KEYS if k in found), None)]
-    for i in range(name_row - 1, -1, -1):
+    # Side by side: the names row is the nearest header line above the column names (or
+    # between them and the data, not the units row) that gives each specimen at most one
+    # distinct name. Exponent writes a name over the first column of its group, or over every
+    # column of it, and may lead the line with a label ('Test ID:'), which is skipped.
+    ends = starts[1:] + [10 ** 9]
+    candidates = list(range(name_row - 1, -1, -1)) + list(range(name_row + 1, tab.data_start))
+    for i in candidates:
         row = tab.rows[i]
-        found: Dict[int, str] = {}
-        ok = any(c.strip() for c in row)
-        for j, cell in enumerate(row):
-            if not cell.strip():
+        cells = [(j, c.strip().strip('"').strip()) for j, c in enumerate(row) if c.strip().strip('"').strip()]
+        if not cells or all(_is_unit_cell(c) for _, c in cells):
+            continue
+        if re.search(r"[:=]$", cells[0][1]):
+            cells = cells[1:]
+        found: Dict[int, set] = {}
+        for j, cell in cells:
+            k = max((n for n, st in enumerate(starts) if st <= j), default=0)
+            if j >= ends[k]:
                 continue
-            k = max((n for n, s in enumerate(starts) if s <= j), default=0)
-            if k in found:
-                ok = False
-                break
-            found[k] = cell.strip()
-        if ok and len(found) >= 2:
-            return [found.get(k) for k in range(len(groups))]
+            found.setdefault(k, set()).add(cell)
+        if len(found) >= 2 and all(len(v) == 1 for v in found.values()):
+            return [next(iter(found[k])) if k in found else None for k in range(len(groups))]
     return [None] * len(groups)
 
 
-def _orient_and_check(path, name, d, f, lines) -> Tuple[np.ndarray, np.ndarray]:
-    if d[-1] < d[0]:
+def _loading_branch(path, name, d, f, lines, trigger_N: Optional[float],
+                    trigger_fraction: float):
+    """Orient, cut at the maximum travel and at first contact (module docstring).
+
+    Returns (row slice kept, displacement from contact in mm, force in N, cut record).
+    """
+    k = int(np.argmax(np.abs(d - d[0])))
+    if d[k] < d[0]:
         d = -d
     if abs(f.min()) > abs(f.max()):
         f = -f
-    d = d - d[0]
     span = float(d.max() - d.min())
     if span == 0.0:
         raise DataError(f"{path}: specimen '{name}': displacement never changes "
                         f"(lines {lines[0]}-{lines[-1]}); is the distance column right?")
-    back = np.maximum.accumulate(d) - d
+    end = int(np.argmax(d))            # first row at the maximum travel
+    db, fb = d[: end + 1], f[: end + 1]
+    back = np.maximum.accumulate(db) - db
     tol = max(0.005, 0.01 * span)
     bad = np.nonzero(back > tol)[0]
     if bad.size:
-        k = int(bad[0])
+        j = int(bad[0])
         raise DataError(
-            f"{path}, line {lines[k]}: specimen '{name}': displacement runs backwards "
-            f"({d[k]:.4g} mm after {np.maximum.accumulate(d)[k]:.4g} mm, more than the "
-            f"{tol:.3g} mm noise allowance); keep only the loading branch")
-    return d, f
+            f"{path}, line {lines[j]}: specimen '{name}': displacement runs backwards before the "
+            f"maximum travel ({db[j] - d[0]:.4g} mm after {np.maximum.accumulate(db)[j] - d[0]:.4g} mm, "
+            f"more than the {tol:.3g} mm noise allowance); the loading branch must advance "
+            f"(a return stroke after the maximum travel is cut by itself)")
+    peak = float(bin_curve(db, fb)[1].max())   # binned: the raw maximum is biased up by noise
+    if not peak > 0:
+        raise DataError(f"{path}: specimen '{name}': no compressive force on the loading branch "
+                        f"(largest {peak:.4g} N, lines {lines[0]}-{lines[end]}); is the force column right?")
+    f_t = float(trigger_N) if trigger_N is not None else trigger_fraction * peak
+    if not f_t < peak:
+        raise DataError(f"{path}: specimen '{name}': the trigger force {f_t:.4g} N is not below the "
+                        f"peak force {peak:.4g} N; give a smaller trigger (--trigger)")
+    start, zero = first_contact(db, fb, f_t)
+    cut = {
+        "trigger_force_N": f_t,
+        "rows_in_file": int(d.size),
+        "rows_kept": int(end + 1 - start),
+        "rows_before_contact": int(start),
+        "pre_contact_travel_mm": float(zero - d[0]),
+        "rows_after_max_travel": int(d.size - end - 1),
+        "max_travel_mm": float(d[end] - zero),
+        "return_stroke_mm": float(d[end] - d[-1]),
+        "contact_line": int(lines[start]),
+        "max_travel_line": int(lines[end]),
+    }
+    return slice(start, end + 1), db[start:] - zero, fb[start:], cut
 
 
-def _read_file(path: Path) -> List[Specimen]:
+def _read_file(path: Path, trigger_N: Optional[float] = None,
+               trigger_fraction: float = TRIGGER_FRACTION) -> List[Specimen]:
     tab = _Table(path)
     name_row, cols = _find_columns(tab)
     if not any(c.role == "force" for c in cols):
@@ -406,10 +461,13 @@ def _read_file(path: Path) -> List[Specimen]:
                             f"{'' if len(rows) == 1 else 's'}; a curve needs at least two")
         arr = np.array(rows, dtype=float)
         col = {c.role: arr[:, n] * c.factor for n, c in enumerate(group)}
-        d, f = _orient_and_check(path, gname, col["distance"], col["force"], lines)
+        keep, d, f, cut = _loading_branch(path, gname, col["distance"], col["force"], lines,
+                                          trigger_N, trigger_fraction)
         t = col.get("time")
+        if t is not None:
+            t = t[keep] - t[keep][0]
         out.append(Specimen(name=gname, source_file=str(path), displacement_mm=d, force_N=f,
-                            time_s=None if t is None else t - t[0], first_line=lines[0]))
+                            time_s=t, first_line=lines[keep.start], cut=cut))
     return out
 
 
@@ -425,16 +483,20 @@ class Frame:
     tail_compliance_mm_per_N: float   # slope used above the largest measured force
 
 
-def read_frame(path) -> Frame:
-    """Read a frame-stiffness run (same formats as :func:`read_measured`).
+def read_frame(path, trigger_N: Optional[float] = None,
+               trigger_fraction: float = TRIGGER_FRACTION) -> Frame:
+    """Read a frame-stiffness run (same formats and loading-branch rule as :func:`read_measured`).
 
-    Only the loading branch up to the largest force is used, reduced to rows
-    where the force sets a new maximum so that deflection is a function of
-    force. Above the largest measured force the deflection is extrapolated
-    with the compliance of the upper half of the run.
+    The branch runs from the frame run's *own* first contact (its trigger)
+    to its maximum travel, so the platen's travel before it touches the
+    anvil is never counted as deflection. Below the trigger force the
+    deflection is linear from zero with the compliance just above it. The branch up to the largest force is
+    reduced to rows where the force sets a new maximum, so that deflection
+    is a function of force. Above the largest measured force the deflection
+    is extrapolated with the compliance of the upper half of the run.
     """
     path = Path(path)
-    specs = _read_file(path)
+    specs = _read_file(path, trigger_N, trigger_fraction)
     if len(specs) != 1:
         raise DataError(f"{path}: a frame file must hold one curve, found {len(specs)}")
     d, f = specs[0].displacement_mm, specs[0].force_N
@@ -442,13 +504,20 @@ def read_frame(path) -> Frame:
     d, f = d[: top + 1], f[: top + 1]
     keep = np.concatenate([[True], f[1:] > np.maximum.accumulate(f)[:-1]])
     d, f = d[keep], f[keep]
-    if f[0] > 0:
-        d, f = np.concatenate([[0.0], d]), np.concatenate([[0.0], f])
-    elif f[0] < 0:
-        keep = f >= 0
-        d, f = d[keep], f[keep]
     if f.size < 2 or f[-1] <= 0:
         raise DataError(f"{path}: frame run has no rising force (largest {f.max():.4g} N)")
+    # Below the trigger the frame's deflection is not measured: take it as linear from zero
+    # force with the compliance just above the trigger (rows within the first 10 % of the
+    # force range above it, or the first two rows), so that the specimen loses its share.
+    f_t = specs[0].cut["trigger_force_N"]
+    low = f <= f_t + 0.1 * (f[-1] - f_t)
+    if np.count_nonzero(low) < 2:
+        low = np.arange(f.size) < 2
+    c0 = max(float(np.polyfit(f[low], d[low], 1)[0]), 0.0) if np.ptp(f[low]) > 0 else 0.0
+    d = np.concatenate([[0.0], c0 * f_t + d])
+    f = np.concatenate([[0.0], f])
+    keep = np.concatenate([[True], np.diff(f) > 0])
+    d, f = d[keep], f[keep]
     upper = f >= 0.5 * f[-1]
     if np.count_nonzero(upper) >= 2:
         tail = float(np.polyfit(f[upper], d[upper], 1)[0])
@@ -467,40 +536,61 @@ def frame_deflection_mm(frame: Frame, force_N) -> np.ndarray:
 
 
 def subtract_frame(spec: Specimen, frame: Frame) -> Specimen:
-    d = spec.displacement_mm - frame_deflection_mm(frame, spec.force_N)
-    return replace(spec, displacement_mm=d - d[0], frame_corrected=True)
+    """The specimen's displacement less the machine's deflection, zero kept at first contact.
+
+    The specimen's zero is where its force crossed the trigger; the machine
+    had deflected by its deflection at that force already, so only the
+    deflection beyond it is subtracted.
+    """
+    f_t = spec.cut["trigger_force_N"] if spec.cut else 0.0
+    d = spec.displacement_mm - (frame_deflection_mm(frame, spec.force_N) - frame_deflection_mm(frame, [f_t])[0])
+    return replace(spec, displacement_mm=d, frame_corrected=True)
 
 
 # --------------------------------------------------------------------------- public
 
-def read_measured(paths: Iterable, frame=None) -> List[Specimen]:
-    """Read measured curves from ``paths``; ``frame`` is a frame-stiffness file or :class:`Frame`."""
+def read_measured(paths: Iterable, frame=None, trigger_N: Optional[float] = None,
+                  trigger_fraction: float = TRIGGER_FRACTION) -> List[Specimen]:
+    """Read measured curves from ``paths``; ``frame`` is a frame-stiffness file or :class:`Frame`.
+
+    Every curve is cut to its loading branch (module docstring) with the
+    trigger force ``trigger_N`` (N) or, when None, ``trigger_fraction`` x
+    its own peak force. The frame run uses its own trigger by the same rule.
+    """
     paths = [Path(p) for p in ([paths] if isinstance(paths, (str, Path)) else paths)]
     if not paths:
         raise DataError("no measured files given")
     fr = None
     if frame is not None:
-        fr = frame if isinstance(frame, Frame) else read_frame(frame)
+        fr = frame if isinstance(frame, Frame) else read_frame(frame, trigger_fraction=trigger_fraction)
     out: List[Specimen] = []
     for p in paths:
-        for s in _read_file(p):
+        for s in _read_file(p, trigger_N, trigger_fraction):
             out.append(subtract_frame(s, fr) if fr is not None else s)
     return out
 
 
 def analyse(spec: Specimen, drop_fraction: float = 0.15) -> dict:
-    """Per-specimen figures for ``measured_summary.json``."""
-    r = find_rupture(spec.displacement_mm, spec.force_N, drop_fraction=drop_fraction)
-    k = initial_stiffness(spec.displacement_mm, spec.force_N, drop_fraction=drop_fraction)
+    """Per-specimen figures for ``measured_summary.json``.
+
+    Rupture and initial stiffness are found on the binned curve
+    (:func:`tdem.measure.curve.bin_curve`), so that noise on densely
+    sampled records moves neither.
+    """
+    d, f = bin_curve(spec.displacement_mm, spec.force_N)
+    r = find_rupture(d, f, drop_fraction=drop_fraction)
+    k = initial_stiffness(d, f, up_to=r.force_N if r is not None else "peak", drop_fraction=drop_fraction)
     return {
         "name": spec.name,
         "source_file": spec.source_file,
         "n_points": int(spec.force_N.size),
-        "peak_force_N": float(spec.force_N.max()),
+        "peak_force_N": float(f.max()),
         "rupture_force_N": None if r is None else r.force_N,
         "rupture_displacement_mm": None if r is None else r.displacement_mm,
         "initial_stiffness_N_per_mm": float(k) if np.isfinite(k) else None,
         "frame_corrected": spec.frame_corrected,
+        "cut": spec.cut,
+        "geometry": spec.geometry,
     }
 
 

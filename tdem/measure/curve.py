@@ -29,13 +29,34 @@ Rules, in one place:
   noise and outliers) and the steepest sub-band wins. Taking the steepest
   sub-band keeps a seating toe that reaches above 10 % and a softening just
   below the peak from biasing the slope low.
+* **First contact** (:func:`contact_zero`): with a trigger force F_t, the
+  specimen is in contact from the first row after the *last* row before
+  the peak force whose force lies below F_t; displacement zero is the
+  linear interpolation of the crossing of F_t between those two rows. Taking
+  the last crossing before the peak makes noise spikes above F_t during a
+  dwell or the pre-contact travel irrelevant. tdem's default trigger is
+  ``TRIGGER_FRACTION`` (2 %) of the peak force; measured and simulated
+  curves that are compared get the same absolute F_t (docs/loop.md). The
+  rule is applied to the binned curve (next point, :func:`first_contact`),
+  so the noise does not move the zero.
+* **Binning before detection** (:func:`bin_curve`): measured curves are
+  sampled densely (200 Hz is ~1 um of travel per sample at 10 mm/min), so
+  a running maximum of raw samples follows the noise. Rupture and stiffness
+  of measured curves (``tdem measured``) and of every curve the loop
+  compares are found on the curve averaged over consecutive displacement
+  bins ``1 / BIN_COUNT`` of its travel wide (bin means of displacement and
+  of force); a curve sampled more coarsely than that is left as it is.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional, Union
+from typing import Optional, Tuple, Union
 
 import numpy as np
+
+
+TRIGGER_FRACTION = 0.02   # default trigger force, share of the peak force
+BIN_COUNT = 200           # displacement bins over a curve's travel before rupture detection
 
 
 @dataclass(frozen=True)
@@ -293,3 +314,81 @@ def nrmse(a, b) -> float:
     if span == 0.0:
         raise ValueError("nrmse reference has zero range")
     return float(np.sqrt(np.mean((a[ok] - b[ok]) ** 2)) / span)
+
+
+def contact_zero(displacement_mm, force_N, trigger_N: float) -> Tuple[int, float]:
+    """First contact by the trigger rule (module docstring): (first row in contact, zero in mm).
+
+    The first row in contact is the one after the last row before the peak
+    whose force is below ``trigger_N``; the zero is the displacement where
+    the force crosses ``trigger_N`` between those two rows (linear
+    interpolation). A curve that is at or above the trigger from its first
+    row (an export that already starts at the instrument's own trigger)
+    returns (0, its first displacement).
+    """
+    d, f = _as_curve(displacement_mm, force_N)
+    if d.size == 0:
+        return 0, 0.0
+    top = int(np.argmax(f))
+    below = np.nonzero(f[: top + 1] < trigger_N)[0]
+    if below.size == 0:
+        return 0, float(d[0])
+    j = int(below[-1])
+    if j + 1 >= d.size:
+        return j, float(d[j])
+    df = f[j + 1] - f[j]
+    w = (trigger_N - f[j]) / df if df > 0 else 1.0
+    return j + 1, float(d[j] + np.clip(w, 0.0, 1.0) * (d[j + 1] - d[j]))
+
+
+def first_contact(displacement_mm, force_N, trigger_N: float, n_bins: int = BIN_COUNT) -> Tuple[int, float]:
+    """(first row in contact, zero in mm): the trigger rule applied to the binned curve.
+
+    On raw samples with noise of sd s the force hovers about the trigger
+    for ~4 s / slope of travel, and the last sample below it falls late in
+    that stretch: a zero biased towards larger displacement. Bin means
+    (:func:`bin_curve`) cut that noise by the square root of the samples per
+    bin. The first row kept is the first raw row at or beyond the zero.
+    """
+    d, f = _as_curve(displacement_mm, force_N)
+    if d.size == 0:
+        return 0, 0.0
+    db, fb = bin_curve(d, f, n_bins)
+    _, zero = contact_zero(db, fb, trigger_N)
+    if db is d:   # not binned: the rule's own row
+        return contact_zero(d, f, trigger_N)
+    ahead = np.nonzero(np.maximum.accumulate(d) >= zero)[0]
+    return (int(ahead[0]) if ahead.size else d.size - 1), zero
+
+
+def zero_at_contact(displacement_mm, force_N, trigger_N: float) -> Tuple[np.ndarray, np.ndarray]:
+    """The curve from first contact on (:func:`first_contact`), displacement measured from it."""
+    d, f = _as_curve(displacement_mm, force_N)
+    start, zero = first_contact(d, f, trigger_N)
+    return d[start:] - zero, f[start:]
+
+
+def bin_curve(displacement_mm, force_N, n_bins: int = BIN_COUNT) -> Tuple[np.ndarray, np.ndarray]:
+    """Bin means of displacement and force over ``n_bins`` equal displacement bins of the travel.
+
+    Rows are taken in their order (a loading branch: displacement never
+    falls by more than noise); a bin holds the consecutive rows whose
+    displacement falls into it, and empty bins are skipped. A curve with no
+    more rows than bins is returned unchanged: binning it would only move
+    its samples.
+    """
+    d, f = _as_curve(displacement_mm, force_N)
+    if d.size <= n_bins:
+        return d, f
+    lo, hi = float(d.min()), float(d.max())
+    if hi <= lo:
+        return d, f
+    idx = np.clip(((d - lo) / (hi - lo) * n_bins).astype(int), 0, n_bins - 1)
+    # consecutive runs of one bin index (a bin revisited after noise stays one bin: use the
+    # running maximum of the index, as the platen only advances)
+    idx = np.maximum.accumulate(idx)
+    counts = np.bincount(idx, minlength=n_bins)
+    has = counts > 0
+    db = np.bincount(idx, weights=d, minlength=n_bins)[has] / counts[has]
+    fb = np.bincount(idx, weights=f, minlength=n_bins)[has] / counts[has]
+    return db, fb
