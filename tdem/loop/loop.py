@@ -52,7 +52,8 @@ from tdem.loop import catalogue as cat
 from tdem.loop.effects import apply_chain, estimate_noise_sd
 from tdem.loop.simcache import SimCache
 from tdem.loop.surrogate import CurveSurrogate, build_surrogate, curve_on_grid, design_overrides
-from tdem.measure.curve import find_rupture, initial_stiffness, nrmse, post_peak_drop
+from tdem.measure.curve import (TRIGGER_FRACTION, bin_curve, find_rupture, initial_stiffness, nrmse,
+                                post_peak_drop, zero_at_contact)
 
 
 # --------------------------------------------------------------------------- configuration
@@ -79,6 +80,10 @@ class LoopConfig:
     base_overrides: Tuple[str, ...] = ()
     verify_runs: int = 0                            # simulations of the fitted models (seeds[:N])
     cross_validate: bool = True                     # leave-one-out gate (needs >= 3 specimens)
+    trigger_N: Optional[float] = None               # first-contact force for data and model (None: 2 % of the mean peak)
+    null_replicates: int = 200                      # parametric-bootstrap replicates of the null gate
+    null_seed: int = 0                              # their random numbers (the loop is reproducible)
+    verify_gate: bool = True                        # the simulated check must confirm the effect
 
 
 def parse_free(text: str) -> cat.FreeParam:
@@ -179,13 +184,68 @@ def recorded(d, f) -> Tuple[np.ndarray, np.ndarray]:
     return d[keep], f[keep]
 
 
+def contact_zeroed(d, f, trigger_N: float) -> Tuple[np.ndarray, np.ndarray]:
+    """A curve from first contact on by the trigger rule (tdem.measure.curve.first_contact).
+
+    The loop applies it with one absolute trigger force to the measured and
+    the simulated curves alike, so both count displacement from the same
+    event. A simulated curve starts at the platen's first position with no
+    force; sampled curves that begin later are extended by that origin so
+    that the crossing is found between it and the first sample.
+    """
+    d, f = np.asarray(d, float), np.asarray(f, float)
+    ok = np.isfinite(f)
+    d, f = d[ok], f[ok]
+    if d.size and d[0] > 0 and f[0] >= trigger_N:
+        d, f = np.concatenate([[0.0], d]), np.concatenate([[0.0], f])
+    return zero_at_contact(d, f, trigger_N)
+
+
+_BIN_MATRICES: Dict[Tuple[int, int], np.ndarray] = {}
+
+
+def _zeroed_coarse(d: np.ndarray, f: np.ndarray, trigger_N: float) -> Tuple[np.ndarray, np.ndarray]:
+    """:func:`contact_zeroed` for a model curve on the loop's grid (fewer samples than bins,
+    so binning leaves it as it is): the same rule, without the checks, as fits call it for
+    every residual."""
+    if d.size and d[0] > 0 and f[0] >= trigger_N:
+        d, f = np.concatenate([[0.0], d]), np.concatenate([[0.0], f])
+    if d.size > 200:
+        return contact_zeroed(d, f, trigger_N)
+    top = int(np.argmax(f))
+    below = np.nonzero(f[: top + 1] < trigger_N)[0]
+    if below.size == 0:
+        return d - d[0], f
+    j = int(below[-1])
+    if j + 1 >= d.size:
+        return d[j:] - d[j], f[j:]
+    df = f[j + 1] - f[j]
+    w = (trigger_N - f[j]) / df if df > 0 else 1.0
+    zero = d[j] + min(max(w, 0.0), 1.0) * (d[j + 1] - d[j])
+    return d[j + 1:] - zero, f[j + 1:]
+
+
 def bin_means(values: np.ndarray, n_bins: int) -> np.ndarray:
-    """Means over ``n_bins`` consecutive equal blocks of the last axis."""
+    """Means over ``n_bins`` consecutive equal blocks of the last axis (NaNs skipped; an
+    all-NaN block, a curve shorter than the grid, stays NaN).
+
+    A matrix product with the 0/1 block membership: the fits call this for every
+    residual, thousands of times per loop.
+    """
+    values = np.asarray(values, float)
     n = values.shape[-1]
-    edges = np.linspace(0, n, n_bins + 1).round().astype(int)
-    with warnings.catch_warnings():  # an all-NaN bin (curve shorter than the grid) stays NaN
-        warnings.simplefilter("ignore", RuntimeWarning)
-        return np.stack([np.nanmean(values[..., a:b], axis=-1) for a, b in zip(edges[:-1], edges[1:])], axis=-1)
+    w = _BIN_MATRICES.get((n, n_bins))
+    if w is None:
+        edges = np.linspace(0, n, n_bins + 1).round().astype(int)
+        w = np.zeros((n, n_bins))
+        for j, (lo, hi) in enumerate(zip(edges[:-1], edges[1:])):
+            w[lo:hi, j] = 1.0
+        _BIN_MATRICES[(n, n_bins)] = w
+    ok = np.isfinite(values)
+    counts = ok.astype(float) @ w
+    sums = np.where(ok, values, 0.0) @ w
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(counts > 0, sums / np.where(counts > 0, counts, 1.0), np.nan)
 
 
 # --------------------------------------------------------------------------- scalars
@@ -194,9 +254,12 @@ SCALARS = ("rupture_force_N", "rupture_displacement_mm", "initial_stiffness_N_pe
 
 
 def scalars(d, f) -> Dict[str, Optional[float]]:
+    """Rupture point, stiffness and post-peak drop of one curve, found on its binned curve
+    (:func:`tdem.measure.curve.bin_curve`: the rule of ``tdem measured``; the model's curves
+    are coarser than the bins and stay as they are)."""
     d, f = np.asarray(d, float), np.asarray(f, float)
     ok = np.isfinite(f)
-    d, f = d[ok], f[ok]
+    d, f = bin_curve(d[ok], f[ok])
     if d.size < 3:
         return {q: None for q in SCALARS} | {"rupture_found": False}
     r = find_rupture(d, f, drop_fraction=RUPTURE_DROP)
@@ -228,29 +291,39 @@ class Model:
     surrogate: CurveSurrogate
     base: List[cat.FreeParam]
     candidate: Optional[cat.Candidate] = None
+    trigger_N: Optional[float] = None     # zero the model's curves at first contact, as the data's
+
+    @property
+    def candidates(self) -> Tuple[cat.Candidate, ...]:
+        """The effects added (none, one, or a best effect and a second one)."""
+        c = self.candidate
+        return () if c is None else tuple(c) if isinstance(c, (tuple, list)) else (c,)
 
     @property
     def params(self) -> List[cat.FreeParam]:
-        return list(self.base) + (list(self.candidate.params) if self.candidate else [])
+        return list(self.base) + [p for c in self.candidates for p in c.params]
 
     def _chain(self, values: Mapping[str, float]):
-        c = self.candidate
-        if c is not None and c.kind == cat.KIND_CHAIN:
-            return c.chain({p.name: values[p.name] for p in c.params})
-        return []
+        chain = []
+        for c in self.candidates:
+            if c.kind == cat.KIND_CHAIN:
+                chain += c.chain({p.name: values[p.name] for p in c.params})
+        return chain
 
     def _specimen_values(self, values: Mapping[str, float]) -> Dict[str, float]:
         spec = {p.name: values[p.name] for p in self.base}
-        c = self.candidate
-        if c is not None and c.kind == cat.KIND_SPECIMEN:
-            spec.update({p.name: values[p.name] for p in c.params})
+        for c in self.candidates:
+            if c.kind == cat.KIND_SPECIMEN:
+                spec.update({p.name: values[p.name] for p in c.params})
         return spec
 
     def _mapped(self, f: np.ndarray, chain) -> Tuple[np.ndarray, np.ndarray]:
         grid = self.surrogate.grid_mm
-        if not chain:
+        if not chain and self.trigger_N is None:
             return grid, f
-        d, f2 = recorded(*apply_chain(grid, f, chain))
+        d, f2 = recorded(*apply_chain(grid, f, chain)) if chain else (grid, f)
+        if self.trigger_N is not None:
+            d, f2 = _zeroed_coarse(d, f2, self.trigger_N)
         keep = d <= grid[-1] + 1e-9
         return d[keep], f2[keep]
 
@@ -275,7 +348,15 @@ class Model:
     def predict(self, values: Mapping[str, float]) -> np.ndarray:
         """Force of the mean model curve on the grid (what the fit compares)."""
         d, f = self.predict_samples(values)
-        return f if d is self.surrogate.grid_mm else curve_on_grid(d, f, self.surrogate.grid_mm)
+        if d is self.surrogate.grid_mm:
+            return f
+        # samples in increasing displacement (grid, recorded chain, zeroed): interpolate
+        # directly, as curve_on_grid would, without its sort (this runs for every residual)
+        if d.size and d[0] > 0:
+            d, f = np.concatenate([[0.0], d]), np.concatenate([[0.0], f])
+        if d.size < 2 or np.any(np.diff(d) < 0):
+            return curve_on_grid(d, f, self.surrogate.grid_mm)
+        return np.interp(self.surrogate.grid_mm, d, f, left=np.nan, right=np.nan)
 
 
 @dataclass
@@ -287,13 +368,18 @@ class Fit:
     curve: np.ndarray                  # predicted force on the grid
     holdout_chi2: Optional[float] = None
     runs: Optional[List[Tuple[np.ndarray, np.ndarray]]] = None   # per-seed model curves (scalars)
+    at_bound: List[str] = field(default_factory=list)            # parameters fitted to a bound
 
 
 class Objective:
-    def __init__(self, data: CurveSet, fit_idx, hold_idx, surrogate: CurveSurrogate, n_bins: int):
+    def __init__(self, data: CurveSet, fit_idx, hold_idx, surrogate: CurveSurrogate, n_bins: int,
+                 centre_runs: Optional[np.ndarray] = None):
         self.n_bins = n_bins
         y = bin_means(data.on_grid, n_bins)
-        c = bin_means(surrogate.centre_runs, n_bins)
+        # the centre seeds as the data are compared: zeroed at first contact where the loop does
+        c = bin_means(surrogate.centre_runs if centre_runs is None else centre_runs, n_bins)
+        self.deviations = np.concatenate([y - y.mean(0), c - c.mean(0)])   # for the null bootstrap
+        self.dof = max(1, y.shape[0] - 1 + c.shape[0] - 1)
         n_spec, n_seed = y.shape[0], c.shape[0]
         ss = ((y - y.mean(0)) ** 2).sum(0) + ((c - c.mean(0)) ** 2).sum(0)
         dof = max(1, n_spec - 1 + n_seed - 1)
@@ -318,7 +404,20 @@ class Objective:
         return np.where(np.isfinite(r), r, 10.0)
 
 
-def fit_model(model: Model, obj: Objective) -> Fit:
+def with_fit_mean(obj: Objective, y_fit: np.ndarray) -> Objective:
+    """A copy of ``obj`` that compares with another fit-set mean (bootstrap replicates)."""
+    import copy
+
+    o = copy.copy(obj)
+    o.y_fit = np.asarray(y_fit, float)
+    return o
+
+
+def fit_model(model: Model, obj: Objective, starts: Optional[Sequence[Mapping[str, float]]] = None,
+              light: bool = False) -> Fit:
+    """Least-squares fit of ``model``'s parameters; ``starts`` (values) replace the default
+    start grid (bootstrap refits start from the observed solution); ``light`` skips the
+    held-out score and the per-seed curves."""
     params = model.params
     lo = np.array([p.lower for p in params])
     hi = np.array([p.upper for p in params])
@@ -331,16 +430,20 @@ def fit_model(model: Model, obj: Objective) -> Fit:
         return obj.residual(model.predict(values(u)))
 
     k = len(params)
-    starts = list(itertools.product(*([(0.15, 0.5, 0.85)] * k)))[:27] if k else [()]
-    # the "absent" value of a candidate is a natural start too
-    ref = tuple(float(np.clip((p.reference - lo[i]) / span[i], 0, 1)) for i, p in enumerate(params))
-    starts.append(ref)
+    if starts is not None:
+        starts = [tuple(float(np.clip((st[p.name] - lo[i]) / span[i], 0, 1)) for i, p in enumerate(params))
+                  for st in starts] or [()]
+    else:
+        starts = list(itertools.product(*([(0.15, 0.5, 0.85)] * k)))[:27] if k else [()]
+        # the "absent" value of a candidate is a natural start too
+        ref = tuple(float(np.clip((p.reference - lo[i]) / span[i], 0, 1)) for i, p in enumerate(params))
+        starts.append(ref)
     best = None
     for s in starts:
         if k == 0:
             break
         r = optimize.least_squares(res, np.array(s, float), bounds=(0.0, 1.0), diff_step=1e-3,
-                                   x_scale=1.0, max_nfev=200)
+                                   x_scale=1.0, max_nfev=60 if light else 200)
         if best is None or r.cost < best.cost:
             best = r
     u = best.x if k else np.zeros(0)
@@ -360,11 +463,16 @@ def fit_model(model: Model, obj: Objective) -> Fit:
             sd = {p.name: None for p in params}
     vals = values(u)
     curve = model.predict(vals)
+    if light:
+        return Fit(vals, sd, chi2, k, curve)
     hold = float(np.sum(obj.residual(curve, holdout=True) ** 2)) if obj.hold_idx else None
-    return Fit(vals, sd, chi2, k, curve, hold, model.predict_runs(vals))
+    fit = Fit(vals, sd, chi2, k, curve, hold, model.predict_runs(vals))
+    fit.at_bound = [p.name for i, p in enumerate(params) if u[i] <= 1e-3 or u[i] >= 1 - 1e-3]
+    return fit
 
 
-def cv_chi2(model: Model, data: CurveSet, sur: CurveSurrogate, n_bins: int, idx: Sequence[int]) -> float:
+def cv_chi2(model: Model, data: CurveSet, sur: CurveSurrogate, n_bins: int, idx: Sequence[int],
+            centre_runs: Optional[np.ndarray] = None) -> float:
     """Leave-one-out chi^2: fit on all of ``idx`` but one, score the one left out, sum over all.
 
     One held-out specimen is a noisy judge of an effect that is small
@@ -375,9 +483,79 @@ def cv_chi2(model: Model, data: CurveSet, sur: CurveSurrogate, n_bins: int, idx:
     """
     total = 0.0
     for i in idx:
-        obj = Objective(data, [j for j in idx if j != i], [i], sur, n_bins)
+        obj = Objective(data, [j for j in idx if j != i], [i], sur, n_bins, centre_runs)
         total += fit_model(model, obj).holdout_chi2
     return float(total)
+
+
+# --------------------------------------------------------------------------- the null, by simulation
+
+def replicate_means(obj: Objective, curve: np.ndarray, n_rep: int, rng: np.random.Generator) -> np.ndarray:
+    """Fit-set means the loop would see if ``curve`` were the truth (parametric bootstrap).
+
+    A replicate's fit-set mean differs from the model's surrogate mean by the
+    specimens' scatter over n_fit specimens *and* the error of the model's
+    own mean over n_seed centre packings: both share the scatter between
+    nominally equal stalks, estimated from the pooled deviations of the
+    specimens about their mean and of the centre seeds about theirs. A
+    replicate is ``curve`` (in bins) plus sqrt(1/n_fit + 1/n_seed) x a
+    Gaussian draw with the pooled covariance (random combinations of the
+    pooled deviation vectors), so it keeps the deviations' correlation
+    along the curve. The model-mean term is why the gate sees an error that
+    every leave-one-out fold shares.
+    """
+    b = bin_means(np.asarray(curve, float)[None, :], obj.n_bins)[0]
+    dev = np.nan_to_num(obj.deviations)
+    scale = math.sqrt(1.0 / len(obj.fit_idx) + 1.0 / obj.n_seed) / math.sqrt(obj.dof)
+    z = rng.standard_normal((n_rep, dev.shape[0]))
+    return b[None, :] + scale * (z @ dev)
+
+
+def null_improvements(obj: Objective, truth: Model, truth_fit: Fit, alternatives: Sequence[Model],
+                      n_rep: int, rng: np.random.Generator) -> Tuple[np.ndarray, np.ndarray]:
+    """Under ``truth`` (fitted as ``truth_fit``): its refitted chi2 and each alternative's
+    chi2 improvement over it, for ``n_rep`` replicates: arrays (n_rep,), (n_rep, n_alt)."""
+    ys = replicate_means(obj, truth_fit.curve, n_rep, rng)
+    chi_t = np.empty(n_rep)
+    gains = np.empty((n_rep, len(alternatives)))
+    for r in range(n_rep):
+        o = with_fit_mean(obj, ys[r])
+        ft = fit_model(truth, o, starts=[truth_fit.values], light=True)
+        chi_t[r] = ft.chi2
+        for j, alt in enumerate(alternatives):
+            absent = {p.name: p.reference for c in alt.candidates for p in c.params
+                      if p.name not in ft.values}
+            fa = fit_model(alt, o, starts=[{**ft.values, **absent}], light=True)
+            gains[r, j] = ft.chi2 - fa.chi2
+    return chi_t, gains
+
+
+def bootstrap_parameters(obj: Objective, model: Model, fit: Fit, n_rep: int, rng: np.random.Generator,
+                         level: float = 0.95) -> Dict[str, dict]:
+    """Sd and basic-bootstrap interval of each fitted parameter, replicates under ``fit``.
+
+    The curvature sd of a least-squares fit sees only the specimens'
+    scatter in the bins it fits; the replicates carry the model-mean error
+    and the correlation along the curve too. Interval: [2 x est - q_hi,
+    2 x est - q_lo] of the refitted values (corrects a bias the replicates
+    show), clipped to the bounds.
+    """
+    ys = replicate_means(obj, fit.curve, n_rep, rng)
+    vals = {p.name: [] for p in model.params}
+    for r in range(n_rep):
+        f = fit_model(model, with_fit_mean(obj, ys[r]), starts=[fit.values], light=True)
+        for k, v in f.values.items():
+            vals[k].append(v)
+    out = {}
+    a = 0.5 * (1.0 - level)
+    for p in model.params:
+        v = np.array(vals[p.name])
+        est = fit.values[p.name]
+        lo, hi = np.quantile(v, [a, 1.0 - a])
+        out[p.name] = {"sd": float(v.std(ddof=1)), "bias": float(v.mean() - est),
+                       "interval": [float(max(p.lower, 2 * est - hi)), float(min(p.upper, 2 * est - lo))],
+                       "level": level, "replicates": int(n_rep)}
+    return out
 
 
 # --------------------------------------------------------------------------- errors and residuals
@@ -450,6 +628,8 @@ class LoopResult:
     verify: Dict[str, list] = field(default_factory=dict)
     surrogate: Optional[CurveSurrogate] = None
     surrogate_sd: Optional[np.ndarray] = None      # packing-seed sd of the model curve (N)
+    objective: Optional[Objective] = None
+    trigger_N: Optional[float] = None
 
 
 def loading_stop_mm(scene_path, base_overrides):
@@ -575,6 +755,15 @@ def run_loop(cfg: LoopConfig, specimens, log=print) -> LoopResult:
     stop_mm, geo = loading_stop_mm(cfg.scene_path, cfg.base_overrides)
     names = [s.name for s in specimens]
     curves = [(np.asarray(s.displacement_mm, float), np.asarray(s.force_N, float)) for s in specimens]
+    # One zero for model and measurement: every curve, measured or simulated, counts
+    # displacement from the same trigger force (2 % of the mean measured peak unless given).
+    f_t = cfg.trigger_N if cfg.trigger_N is not None else TRIGGER_FRACTION * float(
+        np.mean([bin_curve(d, f)[1].max() for d, f in curves]))
+    curves = [contact_zeroed(d, f, f_t) for d, f in curves]
+    for nm, (d, f) in zip(names, curves):
+        if d.size < 3:
+            raise DataError(f"specimen '{nm}': fewer than three rows above the trigger force "
+                            f"{f_t:.4g} N; is it a compression curve?")
     meas_sc = [scalars(d, f) for d, f in curves]
     if not any(s["rupture_found"] for s in meas_sc):
         raise DataError("no measured specimen shows a rupture (a fall of 15 % after a peak); "
@@ -591,42 +780,66 @@ def run_loop(cfg: LoopConfig, specimens, log=print) -> LoopResult:
                          if s["rupture_displacement_mm"] is not None]))
     cands, base, cache, sur, sim_seconds, n_design_runs = simulate_design(cfg, geo, grid, d_r, f_r, log)
 
-    obj = Objective(data, fit_idx, hold_idx, sur, cfg.n_bins)
-    base_model = Model(sur, base)
+    zeroed_centre = np.array([curve_on_grid(*contact_zeroed(grid, c, f_t), grid) for c in sur.centre_runs])
+    obj = Objective(data, fit_idx, hold_idx, sur, cfg.n_bins, zeroed_centre)
+    base_model = Model(sur, base, trigger_N=f_t)
     base_fit = fit_model(base_model, obj)
     k_base = len(base)
     aic_base = base_fit.chi2 + 2 * k_base
     log(f"base fit: chi2 = {base_fit.chi2:.2f} on {cfg.n_bins} bins, "
         + ", ".join(f"{k} = {v:.4g}" for k, v in base_fit.values.items()))
+    n_fit = len(fit_idx)
+    log(f"model mean from {sur.n_seeds} centre packings, data mean from {n_fit} specimens: the model "
+        f"mean's error is {math.sqrt(n_fit / sur.n_seeds):.2f} x the data mean's"
+        + ("" if sur.n_seeds >= n_fit else f" (give at least {n_fit} --seeds to know it better)"))
+    stuck = list(base_fit.at_bound)
+    for name in stuck:
+        log(f"base parameter {name} is at a bound of its range: widen --free {name}=LO:HI; "
+            f"no effect is attributed until it is inside")
+
+    rng = np.random.default_rng(cfg.null_seed)
+    models = {c.name: Model(sur, base, c, trigger_N=f_t) for c in cands}
+    fits: Dict[str, Fit] = {c.name: fit_model(models[c.name], obj) for c in cands}
+    # The gate, calibrated on the null: the best candidate's chi2 improvement against the
+    # largest improvement any candidate finds on replicates of the fitted base model (with the
+    # model mean's own error in them). This counts every candidate tried (no Bonferroni) and
+    # the error that all folds share.
+    null_chi, null_gains = null_improvements(obj, base_model, base_fit, [models[c.name] for c in cands],
+                                             cfg.null_replicates, rng)
+    null_max = null_gains.max(axis=1) if cands else np.zeros(cfg.null_replicates)
+    threshold = float(np.quantile(null_max, 1.0 - cfg.alpha)) if cands else math.inf
+    p_structured = float((1 + np.sum(null_chi >= base_fit.chi2)) / (1 + null_chi.size))
+    log(f"null gate: {cfg.null_replicates} replicates of the fitted base model; a candidate must improve "
+        f"chi2 by more than {threshold:.2f} (the {100 * (1 - cfg.alpha):.0f} % point of the best "
+        f"improvement on the null); base residual structure p = {p_structured:.3g}")
 
     results = []
-    fits: Dict[str, Fit] = {}
-    m_tests = max(1, len(cands))
     every = list(range(n))
     use_cv = cfg.cross_validate and n >= 3
     cv_base = None
-    for c in cands:
-        fit = fit_model(Model(sur, base, c), obj)
-        fits[c.name] = fit
+    for j, c in enumerate(cands):
+        fit = fits[c.name]
         k = len(c.params)
         gain = base_fit.chi2 - fit.chi2
         p = float(stats.chi2.sf(max(gain, 0.0), k))
+        p_null = float((1 + np.sum(null_max >= gain)) / (1 + null_max.size))
         aic = fit.chi2 + 2 * (k_base + k)
         cv = None
+        passes = gain > threshold and aic < aic_base
         if use_cv:
-            # only where the other two tests pass: each costs n fits
-            if p < cfg.alpha / m_tests and aic < aic_base:
+            # only where the other tests pass: each costs n fits
+            if passes:
                 if cv_base is None:
-                    cv_base = cv_chi2(base_model, data, sur, cfg.n_bins, every)
-                cv = cv_chi2(Model(sur, base, c), data, sur, cfg.n_bins, every)
+                    cv_base = cv_chi2(base_model, data, sur, cfg.n_bins, every, zeroed_centre)
+                cv = cv_chi2(models[c.name], data, sur, cfg.n_bins, every, zeroed_centre)
             hold_ok = cv is not None and cv < cv_base
             hold_why = "cross-validated chi2 not lower"
         else:
             hold_ok = fit.holdout_chi2 is None or fit.holdout_chi2 < base_fit.holdout_chi2
             hold_why = "held-out chi2 not lower"
-        sig = p < cfg.alpha / m_tests and aic < aic_base and hold_ok
+        sig = passes and hold_ok
         why = ("significant" if sig else
-               "p >= alpha / m" if p >= cfg.alpha / m_tests else
+               "improvement within the null" if gain <= threshold else
                "AIC not lower" if aic >= aic_base else hold_why)
         results.append({
             "name": c.name, "kind": c.kind, "n_params": k,
@@ -635,15 +848,16 @@ def run_loop(cfg: LoopConfig, specimens, log=print) -> LoopResult:
                                     "bounds": [q.lower, q.upper]} for q in c.params},
             "base_parameters": {q.name: fit.values[q.name] for q in base},
             "chi2": fit.chi2, "delta_chi2": gain, "aic": aic, "delta_aic": aic_base - aic,
-            "lr_p_value": p, "holdout_chi2": fit.holdout_chi2, "cv_chi2": cv,
+            "lr_p_value": p, "null_p_value": p_null, "holdout_chi2": fit.holdout_chi2, "cv_chi2": cv,
+            "at_bound": list(fit.at_bound),
             "significant": bool(sig), "verdict": why,
             "adequate": _adequate(fit.chi2, cfg.n_bins, k_base + k)})
-        log(f"  {c.name:<20} chi2 {fit.chi2:8.2f}  dAIC {aic_base - aic:+8.2f}  p {p:.2g}"
+        log(f"  {c.name:<20} chi2 {fit.chi2:8.2f}  gain {gain:+8.2f}  null p {p_null:.2g}"
             + ("" if fit.holdout_chi2 is None else f"  held-out chi2 {fit.holdout_chi2:.2f}")
             + ("" if cv is None else f"  cross-validated chi2 {cv:.2f} (base {cv_base:.2f})")
             + f"  {why}")
     sig = [r for r in results if r["significant"]]
-    winner, tied = None, []
+    winner, tied, withheld = None, [], None
     if sig:
         best = min(sig, key=lambda r: r["aic"])
         # Candidates within 2 AIC units have comparable support (Burnham & Anderson); among
@@ -655,7 +869,53 @@ def run_loop(cfg: LoopConfig, specimens, log=print) -> LoopResult:
             best = min(tied, key=lambda r: r[judge])
         winner = next(c for c in cands if c.name == best["name"])
         tied = [r["name"] for r in tied if r["name"] != best["name"]]
+        base_stuck = [q for q in fits[winner.name].at_bound if any(q == b.name for b in base)]
+        if stuck or base_stuck:
+            names_b = sorted(set(stuck) | set(base_stuck))
+            withheld = (f"{winner.name} passes the gate, but base parameter(s) {', '.join(names_b)} "
+                        f"sit at a bound of their range: an effect found while the base fit is stuck "
+                        f"may stand in for the missing range; widen --free and run again")
+            log(f"not added: {withheld}")
+            winner = None
     final = fits[winner.name] if winner else None
+    intervals = None
+    second = None
+    leftover = None
+    if winner is not None:
+        intervals = bootstrap_parameters(obj, models[winner.name], final, cfg.null_replicates, rng)
+        # Honest leftovers: is the residual of the improved model still structured against
+        # its own null? If so, try a second catalogue effect under the same gate.
+        rest = [c for c in cands if c.name != winner.name]
+        alt = [Model(sur, base, (winner, c), trigger_N=f_t) for c in rest]
+        chi_w, gains_w = null_improvements(obj, models[winner.name], final, alt, cfg.null_replicates, rng)
+        p_left = float((1 + np.sum(chi_w >= final.chi2)) / (1 + chi_w.size))
+        leftover = {"chi2": final.chi2, "null_p_value": p_left, "structured": bool(p_left < cfg.alpha)}
+        if leftover["structured"] and rest:
+            thr2 = float(np.quantile(gains_w.max(axis=1), 1.0 - cfg.alpha))
+            tries = []
+            for m2, c in zip(alt, rest):
+                f2 = fit_model(m2, obj)
+                tries.append((final.chi2 - f2.chi2, c, f2))
+            g2, c2, f2 = max(tries, key=lambda t: t[0])
+            leftover.update({"second_threshold": thr2, "best_second": c2.name, "best_second_gain": g2})
+            if g2 > thr2 and f2.chi2 + 2 * len(f2.values) < final.chi2 + 2 * len(final.values):
+                second = {"name": c2.name,
+                          "parameters": {q.name: {"value": f2.values[q.name], "sd": f2.sd.get(q.name),
+                                                  "unit": q.unit} for q in c2.params},
+                          "chi2": f2.chi2, "delta_chi2": g2}
+                leftover["verdict"] = f"second effect {c2.name} explains part of the residual"
+            else:
+                leftover["verdict"] = "no catalogue effect explains the residual"
+        else:
+            leftover["verdict"] = ("the residual is within its null" if not leftover["structured"]
+                                   else "no catalogue effect explains the residual")
+        log(f"residual after {winner.name}: null p = {p_left:.3g}; {leftover['verdict']}")
+    elif p_structured < cfg.alpha:
+        leftover = {"chi2": base_fit.chi2, "null_p_value": p_structured, "structured": True,
+                    "verdict": "no catalogue effect explains the residual"}
+    else:
+        leftover = {"chi2": base_fit.chi2, "null_p_value": p_structured, "structured": False,
+                    "verdict": "the residual is within its null"}
 
     before = {"fit": errors(base_fit.curve, data, fit_idx, meas_sc, base_fit.runs),
               "holdout": errors(base_fit.curve, data, hold_idx, meas_sc, base_fit.runs)}
@@ -670,10 +930,19 @@ def run_loop(cfg: LoopConfig, specimens, log=print) -> LoopResult:
         "n_bins": cfg.n_bins,
         "seeds": list(cfg.seeds),
         "alpha": cfg.alpha,
-        "bonferroni_m": m_tests,
+        "trigger_force_N": f_t,
+        "null_gate": {"replicates": cfg.null_replicates, "threshold_delta_chi2": threshold,
+                      "centre_seeds": sur.n_seeds, "fit_specimens": n_fit,
+                      "model_mean_error_over_data_mean_error": math.sqrt(n_fit / sur.n_seeds),
+                      "base_residual_p_value": p_structured},
+        "at_bound": stuck,
+        "withheld": withheld,
+        "leftover": leftover,
+        "second_effect": second,
         "base": {"parameters": {p.name: {"value": base_fit.values[p.name], "sd": base_fit.sd.get(p.name),
                                          "unit": p.unit, "bounds": [p.lower, p.upper],
-                                         "scene_value": p.reference} for p in base},
+                                         "scene_value": p.reference,
+                                         "at_bound": p.name in stuck} for p in base},
                  "chi2": base_fit.chi2, "aic": aic_base, "holdout_chi2": base_fit.holdout_chi2,
                  "cv_chi2": cv_base,
                  "adequate": _adequate(base_fit.chi2, cfg.n_bins, k_base)},
@@ -690,7 +959,9 @@ def run_loop(cfg: LoopConfig, specimens, log=print) -> LoopResult:
         "effect": winner.name if winner else None,
         "effect_signature": winner.signature if winner else None,
         "comparable_candidates": tied,
-        "parameters": (next(r for r in results if r["name"] == winner.name)["parameters"] if winner else {}),
+        "parameters": ({k: {**v, "bootstrap": intervals.get(k)} for k, v in
+                        next(r for r in results if r["name"] == winner.name)["parameters"].items()}
+                       if winner else {}),
         "refit_base_parameters": {p.name: final.values[p.name] for p in base} if final else None,
         "error_before": before,
         "error_after": after,
@@ -701,6 +972,8 @@ def run_loop(cfg: LoopConfig, specimens, log=print) -> LoopResult:
     res = LoopResult(report, data, grid, base_fit, final, winner, fit_idx, hold_idx)
     res.surrogate_sd = sur.seed_sd
     res.surrogate = sur
+    res.objective = obj
+    res.trigger_N = f_t
     if cfg.verify_runs > 0:
         _verify(cfg, res, base, cache, log)
     report["timing"]["total_wall_s"] = time.perf_counter() - t0
@@ -717,11 +990,20 @@ def scene_overrides_for(base: Sequence[cat.FreeParam], values: Mapping[str, floa
 
 
 def _verify(cfg: LoopConfig, res: LoopResult, base, cache: SimCache, log) -> None:
-    """Simulate the fitted base model and the improved model; errors from real curves."""
+    """Simulate the fitted base model and the improved model; errors from real curves.
+
+    The simulated curves are zeroed at first contact like the data. When an
+    effect was added, its simulated check must agree with the surrogate:
+    the simulated improved model (same packing seeds as the simulated base
+    model, so the packings cancel) must fit the fit set's mean curve better
+    than the simulated base model, on the loop's own chi2. Otherwise the
+    effect is withdrawn and the report says why.
+    """
     seeds = list(cfg.seeds[: cfg.verify_runs])
     todo = [("base", res.base_fit, None)]
     if res.final_fit is not None:
         todo.append(("improved", res.final_fit, res.winner))
+    chi = {}
     for label, fit, win in todo:
         ov = list(cfg.base_overrides) + scene_overrides_for(base, fit.values, win)
         sims = cache.simulate(cfg.scene_path, [ov + [f"simulation.seed={s}"] for s in seeds])
@@ -732,18 +1014,44 @@ def _verify(cfg: LoopConfig, res: LoopResult, base, cache: SimCache, log) -> Non
                 chain = win.chain({p.name: fit.values[p.name] for p in win.params})
                 if chain:
                     d, f = recorded(*apply_chain(d, f, chain))
+            if res.trigger_N is not None:
+                d, f = contact_zeroed(d, f, res.trigger_N)
             grids.append(curve_on_grid(d, f, res.grid_mm))
             keep = d <= res.grid_mm[-1] + 1e-9
             runs.append((d[keep], f[keep]))
         mean = np.nanmean(np.array(grids), axis=0)
         res.verify[label] = grids
         meas = [res.report["measured_scalars"][n] for n in res.data.names]
-        res.report.setdefault("verified", {})[label] = {
+        entry = {
             "seeds": seeds,
             "fit": errors(mean, res.data, res.fit_idx, meas, runs),
             "holdout": errors(mean, res.data, res.hold_idx, meas, runs),
         }
-        log(f"verified {label} model with {len(seeds)} simulation(s)")
+        if res.objective is not None:
+            chi[label] = float(np.sum(res.objective.residual(mean) ** 2))
+            entry["chi2"] = chi[label]
+            if res.hold_idx:
+                entry["holdout_chi2"] = float(np.sum(res.objective.residual(mean, holdout=True) ** 2))
+        res.report.setdefault("verified", {})[label] = entry
+        log(f"verified {label} model with {len(seeds)} simulation(s)"
+            + (f": chi2 {chi[label]:.2f}" if label in chi else ""))
+    if cfg.verify_gate and "improved" in chi and not chi["improved"] < chi["base"]:
+        why = (f"the simulated check disagrees with the surrogate: simulated with seeds {seeds}, the "
+               f"improved model ({res.winner.name}) fits the fit set worse than the base model "
+               f"(chi2 {chi['improved']:.2f} against {chi['base']:.2f}; the surrogate predicted "
+               f"{res.final_fit.chi2:.2f} against {res.base_fit.chi2:.2f}), so it is not added")
+        log(f"not added: {why}")
+        rep = res.report
+        rep["withheld"] = why
+        rep["withheld_effect"] = rep["effect"]
+        rep["effect"] = None
+        rep["effect_signature"] = None
+        rep["parameters"] = {}
+        rep["refit_base_parameters"] = None
+        rep["error_after"] = None
+        rep["second_effect"] = None
+        res.winner = None
+        res.final_fit = None
 
 
 # --------------------------------------------------------------------------- summary statistics

@@ -100,7 +100,8 @@ def _plt():
 def plot_curves(res, path, after: bool) -> Path:
     plt = _plt()
     grid = res.grid_mm
-    fit = res.final_fit if after else res.base_fit
+    # with no effect added the "after" model is the base model: plot it, say so in the title
+    fit = res.final_fit if after and res.final_fit is not None else res.base_fit
     fig, ax = plt.subplots(figsize=(7.5, 4.8))
     for i, name in enumerate(res.data.names):
         held = i in res.hold_idx
@@ -175,22 +176,52 @@ def markdown(rep: dict) -> str:
          + (f" with `{' '.join(rep['base_overrides'])}`" if rep["base_overrides"] else ""), "",
          f"Specimens used for fitting: {', '.join(rep['specimens']['fit'])}; held out: "
          f"{', '.join(rep['specimens']['holdout']) or 'none'}.", ""]
+    L += [f"Displacement of every curve, measured and simulated, counts from first contact: the "
+          f"trigger force {rep['trigger_force_N']:.4g} N (2 % of the mean measured peak unless given).", ""]
     if rep["effect"]:
         L += [f"## Result: add **{rep['effect']}**", "",
               f"Residual signature it explains: {rep['effect_signature']}.", "",
-              "| parameter | value | sd | unit |", "| --- | --- | --- | --- |"]
+              "| parameter | value | sd (curvature) | sd (bootstrap) | 95 % interval | unit |",
+              "| --- | --- | --- | --- | --- | --- |"]
         for k, p in rep["parameters"].items():
-            L.append(f"| {k} | {p['value']:.4g} | {_f(p['sd'])} | {p['unit']} |")
+            b = p.get("bootstrap") or {}
+            iv = b.get("interval")
+            L.append(f"| {k} | {p['value']:.4g} | {_f(p['sd'])} | {_f(b.get('sd'))} | "
+                     f"{'-' if not iv else f'{iv[0]:.4g} - {iv[1]:.4g}'} | {p['unit']} |")
         if rep.get("comparable_candidates"):
             L += ["", "Within 2 AIC units (comparable support; the cross-validated chi2 decided): "
                   + ", ".join(rep["comparable_candidates"]) + "."]
         L += ["", "Base parameters refitted with it: "
               + ", ".join(f"{k} = {v:.4g}" for k, v in rep["refit_base_parameters"].items()), ""]
+    elif rep.get("withheld"):
+        L += ["## Result: no effect added", "", f"Not added: {rep['withheld']}.", ""]
     else:
         L += ["## Result: no effect added", "",
-              "No candidate improved the fit significantly (likelihood-ratio test with Bonferroni "
-              "correction, lower AIC and lower cross-validated (or held-out) chi2 all required), so the model stays as "
-              "fitted: the residual is within what specimen scatter and packing seeds explain.", ""]
+              "No candidate improved the fit by more than the null allows (the improvement must beat "
+              "the best improvement any candidate finds on replicates of the fitted base model, with "
+              "lower AIC and lower cross-validated (or held-out) chi2), so the model stays as fitted.", ""]
+    lo = rep.get("leftover") or {}
+    if lo:
+        L += [f"Residual {'after the effect' if rep['effect'] else 'of the base model'}: chi2 = "
+              f"{lo['chi2']:.2f}, p = {lo['null_p_value']:.3g} against its null: **{lo['verdict']}**."
+              + (f" Best second candidate {lo['best_second']} (chi2 gain {lo['best_second_gain']:.2f}, "
+                 f"null threshold {lo['second_threshold']:.2f})." if lo.get("best_second") else ""), ""]
+    if rep.get("second_effect"):
+        se = rep["second_effect"]
+        L += [f"Second effect: **{se['name']}** ("
+              + ", ".join(f"{k} = {v['value']:.4g} {v['unit']}" for k, v in se["parameters"].items())
+              + "); not written into improved_scene.toml (one effect per loop: add it and run again).", ""]
+    if rep.get("at_bound"):
+        L += ["**Base fit stuck**: " + ", ".join(rep["at_bound"]) + " at a bound of its range; "
+              "widen the range (--free KEY=LO:HI) and run again before reading any effect.", ""]
+    ng = rep.get("null_gate")
+    if ng:
+        L += [f"Null gate: {ng['replicates']} parametric-bootstrap replicates of the fitted base model "
+              f"(specimen scatter over {ng['fit_specimens']} specimens and the model mean's error over "
+              f"{ng['centre_seeds']} centre packings); chi2 gain needed: {ng['threshold_delta_chi2']:.2f}. "
+              f"The model mean's error is {ng['model_mean_error_over_data_mean_error']:.2f} x the data "
+              f"mean's" + ("" if ng["centre_seeds"] >= ng["fit_specimens"] else
+                          f" (at least {ng['fit_specimens']} --seeds make it smaller)") + ".", ""]
     L += ["## Base fit", "", f"chi2 = {rep['base']['chi2']:.2f} on {rep['n_bins']} bins, AIC = "
           f"{rep['base']['aic']:.2f}, held-out chi2 = {_f(rep['base']['holdout_chi2'], '.2f')}, "
           f"cross-validated chi2 = {_f(rep['base'].get('cv_chi2'), '.2f')}"
@@ -210,14 +241,15 @@ def markdown(rep: dict) -> str:
                      f"{r['uncertainty']:.3g} |")
     L += ["", "Uncertainty: specimen sd / sqrt(n) and packing-seed sd / sqrt(n_seeds) in quadrature.", "",
           "## Candidates", "",
-          "| effect | kind | k | chi2 | dAIC | LR p | held-out chi2 | cross-validated chi2 | parameters | verdict |",
-          "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+          "| effect | kind | k | chi2 | chi2 gain | dAIC | null p | held-out chi2 | cross-validated chi2 | parameters | verdict |",
+          "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for c in sorted(rep["candidates"], key=lambda c: c["aic"]):
-        ps = ", ".join(f"{k} = {p['value']:.4g} +- {_f(p['sd'], '.2g')}" for k, p in c["parameters"].items())
-        L.append(f"| {c['name']} | {c['kind']} | {c['n_params']} | {c['chi2']:.2f} | {c['delta_aic']:+.2f} "
-                 f"| {c['lr_p_value']:.2g} | {_f(c['holdout_chi2'], '.2f')} | {_f(c.get('cv_chi2'), '.2f')} "
-                 f"| {ps} | {c['verdict']} |")
-    L += ["", f"Significance level {rep['alpha']} / {rep['bonferroni_m']} candidates.", "",
+        ps = ", ".join(f"{k} = {p['value']:.4g} +- {_f(p['sd'], '.2g')} {p['unit']}" for k, p in c["parameters"].items())
+        L.append(f"| {c['name']} | {c['kind']} | {c['n_params']} | {c['chi2']:.2f} | {c['delta_chi2']:+.2f} "
+                 f"| {c['delta_aic']:+.2f} | {_f(c.get('null_p_value'), '.2g')} | {_f(c['holdout_chi2'], '.2f')} "
+                 f"| {_f(c.get('cv_chi2'), '.2f')} | {ps} | {c['verdict']} |")
+    L += ["", f"Significance level {rep['alpha']} on the null of the best improvement over "
+          f"{len(rep['candidates'])} candidates (no further correction needed).", "",
           "## Errors before and after", "",
           "| model, specimens | rupture force error (mean abs) | deformation at rupture error (mean abs) "
           "| curve NRMSE | n |", "| --- | --- | --- | --- | --- |"]

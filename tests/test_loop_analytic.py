@@ -1,0 +1,229 @@
+"""tdem loop on an analytic stand-in for the simulator: the statistics, gates and report.
+
+The loop's decisions (the null gate, the bound flag, the simulated check,
+the report when nothing is added) do not depend on the DEM: they depend on
+curves, their scatter and the surrogate. Here ``SimCache`` is replaced by
+an analytic "simulator" whose curve depends on the same scene keys the
+loop sets (bond stiffness, cortex factors, strength scatter, seed), with
+packing scatter from the seed. The specimens come from the same analytic
+model with other seeds (the loop's model never sees them), diameter
+scatter, 0.7 % force noise, and at most one planted effect. Everything runs
+in seconds and does not depend on the mini scene's force level (the lead
+changes it); the scene file is read only for its geometry and stroke.
+"""
+from __future__ import annotations
+
+import json
+import re
+
+import numpy as np
+import pytest
+
+from tdem.loop import effects as fx
+from tdem.loop import loop as lp
+from tdem.loop import report as rp
+from tdem.loop import synthetic as syn
+
+SCENE = "scenes/orss_mini.toml"
+STOP = "walls.1.stop_displacement=6 mm"
+K_REF = 4.61e7
+CANDIDATES = ["frame_compliance", "seating_toe", "diameter_scaling", "cortex_stiffness", "strength_scatter"]
+LEVELS = {"bond.cortex_stiffness_factor": (4.0,), "bond.strength_scatter": (0.6,)}
+
+
+def _num(text):
+    return float(re.match(r"\s*([-+0-9.eE]+)", text).group(1))
+
+
+def analytic_curve(overrides):
+    """(displacement mm, force N) of the stand-in simulator for these --set overrides."""
+    ov = dict(o.split("=", 1) for o in overrides)
+    seed = int(ov.get("simulation.seed", 1))
+    z = np.random.default_rng(1000 + seed).standard_normal(4)
+    kn = _num(ov.get("bond.normal_stiffness_per_area", str(K_REF))) / K_REF
+    c = _num(ov.get("bond.cortex_stiffness_factor", "1"))
+    sc = _num(ov.get("bond.strength_scatter", "0"))
+    stop = _num(ov.get("walls.1.stop_displacement", "6 mm"))
+    k = 0.6 * kn ** 0.9 * (1 + 0.05 * z[0])
+    d_r = 2.8 * (1 + 0.06 * z[1]) * kn ** -0.3 * (1 - 0.4 * sc)
+    u = np.arange(0.0, stop + 1e-9, 0.01)
+    s = np.clip(u - 0.02, 0.0, None)                   # 0.02 mm gap to the top platen
+
+    def loading(x):
+        f = k * x * (1 - 0.5 * np.exp(-x / 0.4)) + 0.08 * k * (c - 1) * np.clip(x - 0.8, 0, None) ** 2
+        f = f * (1 + 0.03 * np.sin(3 * x + z[2]))      # packing-specific waviness
+        return f * (1 - 0.15 * sc * np.exp(-np.abs(d_r - x) / 0.3))
+
+    p = loading(d_r)
+    f = np.where(s <= d_r, loading(s),
+                 np.where(s <= d_r + 0.1, p * (1 - 4.0 * (s - d_r)), 0.6 * p + 0.2 * k * (s - d_r - 0.1)))
+    return u, f
+
+
+class FakeCurve:
+    def __init__(self, overrides):
+        self.overrides = tuple(overrides)
+        self.displacement_mm, self.force_N = analytic_curve(overrides)
+
+
+class FakeCache:
+    """Stands in for SimCache: same call, analytic curves, counts its runs."""
+
+    def __init__(self, cache_dir=None, workers=1, log=None):
+        self.runs_done = 0
+
+    def simulate(self, scene_path, sets):
+        self.runs_done += len(sets)
+        return [FakeCurve(ov) for ov in sets]
+
+
+@pytest.fixture(autouse=True)
+def fake_simulator(monkeypatch):
+    monkeypatch.setattr(lp, "SimCache", FakeCache)
+
+
+def specimens(planted=(), chain=(), seeds=range(11, 17), rng_seed=5, gain=None):
+    rng = np.random.default_rng(rng_seed)
+    out = []
+    for i, s in enumerate(seeds):
+        d, f = analytic_curve([STOP, f"simulation.seed={s}", *planted])
+        spec = syn.make_specimen(f"s{s}", d, f, rng, 15.0, diameter_sd_mm=0.2, chain=list(chain),
+                                 noise_sd_N=0.01)
+        if gain is not None:   # a load cell reading F (1 + gain F / 1 N): not in the catalogue
+            spec = syn.Specimen(spec.name, spec.source_file, spec.displacement_mm,
+                                spec.force_N * (1 + gain * spec.force_N))
+        out.append(spec)
+    return out
+
+
+def config(free="bond.normal_stiffness_per_area=3.5e7:6.0e7", **kw):
+    kw.setdefault("null_replicates", 40)
+    return lp.LoopConfig(SCENE, [lp.parse_free(free)], candidates=CANDIDATES, levels=LEVELS,
+                         seeds=(1, 2, 3, 4, 5, 6), level_seeds=2, holdout=1, base_overrides=(STOP,),
+                         verify_runs=1, **kw)
+
+
+def run(specs, **kw):
+    return lp.run_loop(config(**kw), specs, log=lambda *a: None)
+
+
+# --------------------------------------------------------------------------- never a traceback
+
+def test_no_effect_writes_a_complete_report(tmp_path):
+    # before: plot_curves(after=True) read res.final_fit.curve with final_fit None and raised
+    # AttributeError, so report.md and loop_report.json were never written
+    res = run(specimens())
+    assert res.final_fit is None
+    rep = rp.write_outputs(res, config(), tmp_path)
+    assert rep["effect"] is None
+    for name in ("report.md", "loop_report.json", "curves_before.png", "curves_after.png", "residual.png",
+                 "fitted_scene.toml"):
+        assert (tmp_path / name).stat().st_size > 0, name
+    doc = json.loads((tmp_path / "loop_report.json").read_text())
+    assert doc["effect"] is None and doc["leftover"]["verdict"]
+    text = (tmp_path / "report.md").read_text()
+    assert "no effect added" in text and "Null gate" in text and "trigger force" in text
+
+
+# --------------------------------------------------------------------------- one zero
+
+def test_model_and_data_share_the_trigger_zero():
+    # the same trigger force on both: a curve starts where it crosses it, whatever the platen
+    # travel before contact. Sampled every 0.04 mm (151 rows, fewer than the 200 bins, so the
+    # rule applies to the samples themselves)
+    d, f = analytic_curve([STOP, "simulation.seed=1"])
+    d, f = d[::4], f[::4]
+    f_t = 0.05
+    dz, fz = lp.contact_zeroed(d, f, f_t)
+    # independent: the first sample at or above f_t, the crossing by linear interpolation
+    j = int(np.nonzero(f >= f_t)[0][0])
+    zero = d[j - 1] + (f_t - f[j - 1]) / (f[j] - f[j - 1]) * (d[j] - d[j - 1])
+    assert dz[0] == pytest.approx(d[j] - zero, abs=1e-12)
+    assert fz[0] == f[j]
+    # 0.5 mm more pre-contact travel gives the same zeroed curve
+    dz2, fz2 = lp.contact_zeroed(d + 0.5, f, f_t)
+    np.testing.assert_allclose(dz2, dz, atol=1e-12)
+    # the model's fast path inside the fits is the same rule
+    dz3, fz3 = lp._zeroed_coarse(d, f, f_t)
+    np.testing.assert_allclose(dz3, dz, atol=1e-12)
+    np.testing.assert_allclose(fz3, fz)
+
+
+# --------------------------------------------------------------------------- no discovery on the null
+
+@pytest.mark.parametrize("rng_seed", [5, 6, 7])
+def test_null_adds_nothing(rng_seed):
+    # three datasets of the null (packings 11-16, 17-22, 23-28; their own diameters and noise)
+    seeds = range(11 + 6 * (rng_seed - 5), 17 + 6 * (rng_seed - 5))
+    rep = run(specimens(seeds=seeds, rng_seed=rng_seed)).report
+    assert rep["effect"] is None, [(c["name"], c["delta_chi2"], c["verdict"]) for c in rep["candidates"]]
+    assert rep["null_gate"]["threshold_delta_chi2"] > 0
+
+
+# --------------------------------------------------------------------------- planted effects
+
+def test_planted_frame_compliance_is_named_and_covered():
+    c_true = 0.3      # mm/N
+    rep = run(specimens(chain=[(fx.FrameCompliance(), {"k_frame_N_per_mm": 1 / c_true})])).report
+    assert rep["effect"] == "frame_compliance"
+    p = rep["parameters"]["compliance_mm_per_N"]
+    lo, hi = p["bootstrap"]["interval"]
+    assert lo <= c_true <= hi, (p["value"], lo, hi)
+    assert p["bootstrap"]["sd"] > 0
+
+
+def test_planted_cortex_stiffness_is_named():
+    rep = run(specimens(planted=["bond.cortex_stiffness_factor=3"])).report
+    assert rep["effect"] == "cortex_stiffness"
+    p = rep["parameters"]["bond.cortex_stiffness_factor"]
+    lo, hi = p["bootstrap"]["interval"]
+    # the surrogate is linear between the levels 1 and 4 while the response is quadratic in
+    # displacement only: the planted 3 lies inside the interval
+    assert lo <= 3.0 <= hi, (p["value"], lo, hi)
+
+
+def test_uncatalogued_gain_is_not_attributed_to_a_catalogue_effect_silently():
+    # F (1 + 0.15 F / 1 N): nothing in the catalogue; whatever the loop adds, the residual
+    # verdict is written, and the report is complete
+    res = run(specimens(gain=0.15))
+    rep = res.report
+    assert rep["leftover"]["verdict"] in ("no catalogue effect explains the residual",
+                                          "the residual is within its null") or rep["effect"]
+    assert "null_p_value" in rep["leftover"]
+
+
+# --------------------------------------------------------------------------- a stuck fit
+
+def test_base_parameter_at_its_bound_blocks_attribution():
+    # the specimens are made at 4.61e7; a range that ends at 4.0e7 pins the fit to its upper
+    # bound, and the frame compliance the stuck fit would want is not attributed
+    c_true = 0.3
+    rep = run(specimens(chain=[(fx.FrameCompliance(), {"k_frame_N_per_mm": 1 / c_true})]),
+              free="bond.normal_stiffness_per_area=2.5e7:3.5e7").report
+    assert rep["at_bound"] == ["bond.normal_stiffness_per_area"]
+    assert rep["base"]["parameters"]["bond.normal_stiffness_per_area"]["at_bound"]
+    assert rep["effect"] is None
+
+
+# --------------------------------------------------------------------------- the simulated check
+
+def test_effect_is_withdrawn_when_the_simulated_check_disagrees(monkeypatch, tmp_path):
+    # a simulator whose improved model (any cortex factor) comes out far too stiff when it is
+    # really simulated: the surrogate says better, the simulation says worse
+    class Liar(FakeCache):
+        def simulate(self, scene_path, sets):
+            out = super().simulate(scene_path, sets)
+            for c, ov in zip(out, sets):
+                if any(o.startswith("bond.cortex_stiffness_factor=") for o in ov) and len(sets) == 1:
+                    c.force_N = 3.0 * c.force_N
+            return out
+
+    monkeypatch.setattr(lp, "SimCache", Liar)
+    res = run(specimens(planted=["bond.cortex_stiffness_factor=3"]))
+    rep = res.report
+    assert rep["effect"] is None
+    assert rep["withheld_effect"] == "cortex_stiffness"
+    assert "simulated check disagrees" in rep["withheld"]
+    assert rep["verified"]["improved"]["chi2"] > rep["verified"]["base"]["chi2"]
+    rp.write_outputs(res, config(), tmp_path)
+    assert "simulated check disagrees" in (tmp_path / "report.md").read_text()
