@@ -227,3 +227,74 @@ def test_effect_is_withdrawn_when_the_simulated_check_disagrees(monkeypatch, tmp
     assert rep["verified"]["improved"]["chi2"] > rep["verified"]["base"]["chi2"]
     rp.write_outputs(res, config(), tmp_path)
     assert "simulated check disagrees" in (tmp_path / "report.md").read_text()
+
+
+# --------------------------------------------------------------------------- defaults, geometry, CLI
+
+def test_default_free_parameters_are_the_bond_stiffnesses_and_bonding_range():
+    free = lp.default_free(SCENE)
+    assert [p.name for p in free] == list(lp.DEFAULT_FREE)
+    kn, ks, r = free
+    # independent: the mini scene's values are 4.61e7 and 5.21e7 N/m^3 and 1.1, or whatever
+    # the scene says now; the rule is x0.75 - x1.33 and a bonding gap half to twice as wide
+    import tomllib
+    doc = tomllib.loads(open(SCENE).read())["bond"]
+    k0 = float(doc["normal_stiffness_per_area"].split()[0])
+    r0 = float(doc["contact_radius_factor"])
+    assert (kn.lower, kn.upper) == pytest.approx((0.75 * k0, k0 / 0.75))
+    assert (r.lower, r.upper) == pytest.approx((1 + 0.5 * (r0 - 1), 1 + 2 * (r0 - 1)))
+    assert ks.levels[1] == pytest.approx(float(doc["shear_stiffness_per_area"].split()[0]))
+
+
+def _write_specs(tmp_path, specs):
+    return [str(syn.write_csv(tmp_path / f"{s.name}.csv", s)) for s in specs]
+
+
+def test_cli_without_free_prints_defaults_and_writes_a_complete_report(tmp_path, capsys):
+    from tdem.cli import main
+
+    files = _write_specs(tmp_path, specimens())
+    out = tmp_path / "out"
+    argv = ["loop", "--scene", SCENE, "--measured", *files, "--out", str(out), "--set", STOP,
+            "--effects", "frame_compliance,seating_toe", "--seeds", "1,2,3,4,5,6", "--null-replicates", "20",
+            "--verify-runs", "1"]
+    assert main(argv) == 0
+    screen = capsys.readouterr().out
+    assert "no --free given: fitting the default base parameters bond.normal_stiffness_per_area" in screen
+    assert "bond.contact_radius_factor" in screen and "effect added: none" in screen
+    rep = json.loads((out / "loop_report.json").read_text())
+    assert set(rep["base"]["parameters"]) == set(lp.DEFAULT_FREE)
+    assert (out / "report.md").stat().st_size > 0 and (out / "curves_after.png").stat().st_size > 0
+    # a [calibration] table in the loop configuration chooses the keys instead
+    conf = tmp_path / "loop.toml"
+    conf.write_text('[calibration]\nfree = ["bond.normal_stiffness_per_area"]\n')
+    assert main(argv + ["--config", str(conf)]) == 0
+    rep = json.loads((out / "loop_report.json").read_text())
+    assert list(rep["base"]["parameters"]) == ["bond.normal_stiffness_per_area"]
+    conf.write_text('[calibration]\nfree = ["bond.no_such_key"]\n')
+    assert main(argv + ["--config", str(conf)]) == 2
+    assert "bond.no_such_key" in capsys.readouterr().err
+
+
+def test_measured_diameters_are_used_not_fitted(tmp_path):
+    from tdem.loop import measured as m
+
+    # cortex bonds 3x stiffer, diameters 14.9 - 15.35 mm given per specimen
+    diam = [14.9, 15.35, 15.1, 15.0, 15.25, 14.95]
+    rng = np.random.default_rng(9)
+    specs = []
+    for s, D in zip(range(11, 17), diam):
+        d, f = analytic_curve([STOP, f"simulation.seed={s}", "bond.cortex_stiffness_factor=3"])
+        specs.append(syn.make_specimen(f"s{s}", d * D / 15.0, f * D / 15.0, rng, 15.0, noise_sd_N=0.01))
+    geo = tmp_path / "geometry.csv"
+    geo.write_text("specimen,diameter (mm)\n" + "".join(f"s{s},{D}\n" for s, D in zip(range(11, 17), diam)))
+    specs = m.apply_geometry(specs, m.read_geometry(geo))
+    rep = run(specs).report
+    assert rep["measured_diameters_mm"]["s12"] == 15.35
+    assert "diameter_scaling" not in {c["name"] for c in rep["candidates"]}
+    assert rep["effect"] == "cortex_stiffness"
+    lo, hi = rep["parameters"]["bond.cortex_stiffness_factor"]["bootstrap"]["interval"]
+    assert lo <= 3.0 <= hi
+    with pytest.raises(lp.DataError, match="no measured geometry for specimen.*s16"):
+        m.apply_geometry(specs + [syn.Specimen("s16", "", np.arange(3.0), np.arange(3.0))],
+                         {"s11": {"diameter_mm": 15.0}})

@@ -295,6 +295,14 @@ def _register_loop(subparsers) -> None:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="set_",
                    help="override applied to every simulation (like tdem run --set)")
     p.add_argument("--frame", metavar="FILE", help="frame-stiffness run subtracted from every curve")
+    p.add_argument("--trigger", metavar="FORCE",
+                   help="first-contact force for the measured and the simulated curves, e.g. '5 g' "
+                        "(default: 2 %% of the mean measured peak force)")
+    p.add_argument("--geometry", metavar="FILE",
+                   help="measured specimen geometry: CSV/TSV with columns specimen, diameter (mm); "
+                        "each curve is scaled to the model's diameter and diameter_scaling is not fitted")
+    p.add_argument("--null-replicates", type=int, metavar="N",
+                   help="parametric-bootstrap replicates of the null gate and the intervals (default 200)")
     p.add_argument("--workers", type=int, default=2, help="parallel simulations (default 2)")
     p.add_argument("--cache", metavar="DIR", help="simulation cache (default DIR/sim_cache)")
     p.add_argument("--verify-runs", type=int, metavar="N",
@@ -308,7 +316,8 @@ def _register_loop(subparsers) -> None:
 
 
 _LOOP_KEYS = {"free", "effects", "levels", "seeds", "level_seeds", "cross_validate", "holdout", "set", "workers", "verify_runs", "alpha",
-              "n_bins", "n_grid"}
+              "n_bins", "n_grid", "null_replicates", "trigger", "geometry"}
+_CALIBRATION_KEYS = {"free"}
 
 
 def _read_loop_config(path) -> dict:
@@ -321,6 +330,14 @@ def _read_loop_config(path) -> dict:
     except tomllib.TOMLDecodeError as err:
         raise DataError(f"{path}: not valid TOML ({err})") from None
     table = doc.get("loop")
+    cal = doc.get("calibration")
+    if cal is not None:
+        # [calibration] free = ["KEY", ...] or {KEY = [lo, hi]}: the keys the loop frees by default
+        if not isinstance(cal, dict) or set(cal) - _CALIBRATION_KEYS:
+            raise DataError(f"{path}: [calibration] takes only 'free' (a list of scene keys or a "
+                            f"table {{key = [lo, hi]}})")
+        table = dict(table or {})
+        table.setdefault("free", cal.get("free"))
     if not isinstance(table, dict):
         raise DataError(f"{path}: no [loop] table (keys: {', '.join(sorted(_LOOP_KEYS))})")
     bad = set(table) - _LOOP_KEYS
@@ -354,16 +371,21 @@ def run_loop_cli(args) -> int:
     conf = _read_loop_config(args.config) if args.config else {}
     where = args.config or "the command line"
     free = [lp.parse_free(t) for t in args.free]
-    if not free and "free" in conf:
-        if not isinstance(conf["free"], dict):
-            raise DataError(f"{where}: [loop] free must be a table {{key = [lo, hi]}}")
-        for k, v in conf["free"].items():
-            if not (isinstance(v, list) and len(v) in (2, 3)):
-                raise DataError(f"{where}: [loop] free.{k} must be [lo, hi] or [lo, mid, hi]")
-            free.append(lp.parse_free(f"{k}={':'.join(repr(float(x)) for x in v)}"))
+    if not free and conf.get("free") is not None:
+        if isinstance(conf["free"], list) and all(isinstance(k, str) for k in conf["free"]):
+            free = lp.default_free(args.scene, conf["free"], list(conf.get("set", [])) + list(args.set_))
+        elif isinstance(conf["free"], dict):
+            for k, v in conf["free"].items():
+                if not (isinstance(v, list) and len(v) in (2, 3)):
+                    raise DataError(f"{where}: free.{k} must be [lo, hi] or [lo, mid, hi]")
+                free.append(lp.parse_free(f"{k}={':'.join(repr(float(x)) for x in v)}"))
+        else:
+            raise DataError(f"{where}: free must be a list of scene keys or a table {{key = [lo, hi]}}")
     if not free:
-        raise DataError("no free parameters: give --free KEY=LO:HI (e.g. "
-                        "bond.normal_stiffness_per_area=3e7:7e7) or free = {...} in a [loop] table")
+        free = lp.default_free(args.scene, None, list(conf.get("set", [])) + list(args.set_))
+        print("no --free given: fitting the default base parameters "
+              + ", ".join(f"{p.name} = {p.lower:.4g}:{p.upper:.4g}" for p in free)
+              + " (scene units; --free KEY=LO:HI or a [calibration] table chooses others)")
     effects = args.effects.split(",") if args.effects else conf.get("effects")
     levels = {}
     for k, v in (conf.get("levels") or {}).items():
@@ -414,7 +436,12 @@ def run_loop_cli(args) -> int:
         cache_dir=args.cache or str(out / "sim_cache"),
         base_overrides=tuple(list(conf.get("set", [])) + list(args.set_)),
         verify_runs=args.verify_runs if args.verify_runs is not None else int(conf.get("verify_runs", 1)),
-        n_bins=int(conf.get("n_bins", 12)), n_grid=int(conf.get("n_grid", 60)))
+        n_bins=int(conf.get("n_bins", 12)), n_grid=int(conf.get("n_grid", 60)),
+        null_replicates=(args.null_replicates if args.null_replicates is not None
+                         else int(conf.get("null_replicates", 200))))
+    if cfg.null_replicates < 20:
+        raise DataError(f"--null-replicates {cfg.null_replicates}: give at least 20 (the gate is the "
+                        f"95 % point of their distribution)")
     if summary is not None:
         rep = lp.run_summary_loop(cfg, summary)
         rep = rp.write_summary_outputs(rep, cfg, out)
@@ -423,11 +450,27 @@ def run_loop_cli(args) -> int:
               f"{', '.join(rep['explaining_candidates']) or 'none'}")
         print(f"wrote {', '.join(str(out / f) for f in rep['files'])}")
         return 0
-    specimens = m.read_measured(files, frame=args.frame)
+    trigger = parse_trigger(args.trigger or conf.get("trigger"))
+    if trigger is None:
+        # one trigger for every curve: 2 % of the mean peak of the records as read
+        first = m.read_measured(files, frame=args.frame)
+        from tdem.measure.curve import TRIGGER_FRACTION, bin_curve
+        trigger = TRIGGER_FRACTION * sum(float(bin_curve(s.displacement_mm, s.force_N)[1].max())
+                                         for s in first) / len(first)
+    specimens = m.read_measured(files, frame=args.frame, trigger_N=trigger)
+    geometry_file = args.geometry or conf.get("geometry")
+    if geometry_file:
+        specimens = m.apply_geometry(specimens, m.read_geometry(geometry_file))
+    cfg.trigger_N = trigger
     res = lp.run_loop(cfg, specimens)
     rep = rp.write_outputs(res, cfg, out)
-    print(f"effect added: {rep['effect'] or 'none (no candidate improves significantly)'}")
+    print(f"effect added: {rep['effect'] or 'none (' + (rep.get('withheld') or 'no candidate beats the null') + ')'}")
     for k, p in rep["parameters"].items():
-        print(f"  {k} = {p['value']:.4g} +- {p['sd'] or float('nan'):.2g} {p['unit']}")
+        b = p.get("bootstrap") or {}
+        iv = b.get("interval")
+        print(f"  {k} = {p['value']:.4g} {p['unit']}"
+              + (f", 95 % interval {iv[0]:.4g} - {iv[1]:.4g} {p['unit']}" if iv else ""))
+    if rep.get("leftover"):
+        print(f"residual: {rep['leftover']['verdict']} (p = {rep['leftover']['null_p_value']:.3g})")
     print(f"wrote {', '.join(str(out / f) for f in rep['files'])}")
     return 0

@@ -144,6 +144,44 @@ def resolve_free(scene_path, free: Sequence[cat.FreeParam], base_overrides=()) -
     return out
 
 
+DEFAULT_FREE = ("bond.normal_stiffness_per_area", "bond.shear_stiffness_per_area",
+                "bond.contact_radius_factor")
+
+
+def default_free(scene_path, keys: Optional[Sequence[str]] = None, base_overrides=()) -> List[cat.FreeParam]:
+    """Base parameters to fit when none are declared: the bond stiffnesses and the bonding
+    range (or ``keys``), each about the scene's value.
+
+    Ranges: a stiffness from 0.75 x to 1.33 x its value (a third either way on a log
+    scale); the bonding range r (contact_radius_factor, spheres bond within r x their radii)
+    from a gap half as wide to twice as wide, 1 + (r - 1) / 2 to 1 + 2 (r - 1); any other key
+    0.8 x to 1.25 x. The scene's value is the surrogate centre.
+    """
+    import tomllib
+    from tdem.scene.load import apply_overrides
+
+    doc = apply_overrides(tomllib.loads(Path(scene_path).read_text()), list(base_overrides), str(scene_path))
+    out = []
+    for key in (keys if keys is not None else DEFAULT_FREE):
+        raw = _scene_value(doc, key)
+        try:
+            ref = float(raw.split()[0]) if isinstance(raw, str) else float(raw)
+        except (TypeError, ValueError, AttributeError):
+            raise DataError(f"{scene_path}: no numeric value for '{key}' to fit by default; give "
+                            f"--free KEY=LO:HI for the parameters to fit") from None
+        if isinstance(raw, bool) or not ref > 0:
+            raise DataError(f"{scene_path}: '{key}' = {raw!r} cannot be fitted by default (needs a "
+                            f"positive number); give --free {key}=LO:HI")
+        if key.endswith("contact_radius_factor") and ref > 1:
+            lo, hi = 1 + 0.5 * (ref - 1), 1 + 2 * (ref - 1)
+        elif "stiffness" in key:
+            lo, hi = 0.75 * ref, ref / 0.75
+        else:
+            lo, hi = 0.8 * ref, 1.25 * ref
+        out.append(cat.FreeParam(key, "scene", lo, hi, math.nan, (lo, ref, hi), "base"))
+    return out
+
+
 def _override_value(p: cat.FreeParam, v: float) -> str:
     return repr(float(v)) if p.unit in ("scene unit", "-", "scene") else f"{float(v)!r} {p.unit}"
 
@@ -755,6 +793,21 @@ def run_loop(cfg: LoopConfig, specimens, log=print) -> LoopResult:
     stop_mm, geo = loading_stop_mm(cfg.scene_path, cfg.base_overrides)
     names = [s.name for s in specimens]
     curves = [(np.asarray(s.displacement_mm, float), np.asarray(s.force_N, float)) for s in specimens]
+    # Measured diameters are used, not fitted: each curve goes to the model's diameter by
+    # geometric similarity (displacement and force x D_model / D, equal length), and the
+    # diameter_scaling candidate is not tried.
+    given = [getattr(s, "geometry", None) or {} for s in specimens]
+    measured_diameter = all("diameter_mm" in g for g in given)
+    if any("diameter_mm" in g for g in given) and not measured_diameter:
+        missing = [nm for nm, g in zip(names, given) if "diameter_mm" not in g]
+        raise DataError(f"measured diameters given for some specimens but not for "
+                        f"{', '.join(missing)}; give every specimen's diameter or none")
+    if measured_diameter:
+        ratio = [geo.diameter_mm / g["diameter_mm"] for g in given]
+        curves = [(d * r, f * r) for (d, f), r in zip(curves, ratio)]
+        log("measured diameters used: " + ", ".join(f"{nm} {g['diameter_mm']:.4g} mm"
+                                                    for nm, g in zip(names, given))
+            + f"; curves scaled to the model's {geo.diameter_mm:.4g} mm")
     # One zero for model and measurement: every curve, measured or simulated, counts
     # displacement from the same trigger force (2 % of the mean measured peak unless given).
     f_t = cfg.trigger_N if cfg.trigger_N is not None else TRIGGER_FRACTION * float(
@@ -779,7 +832,8 @@ def run_loop(cfg: LoopConfig, specimens, log=print) -> LoopResult:
     d_r = float(np.mean([s["rupture_displacement_mm"] for s in meas_sc
                          if s["rupture_displacement_mm"] is not None]))
     cands, base, cache, sur, sim_seconds, n_design_runs = simulate_design(cfg, geo, grid, d_r, f_r, log)
-
+    if measured_diameter:
+        cands = [c for c in cands if c.name != "diameter_scaling"]
     zeroed_centre = np.array([curve_on_grid(*contact_zeroed(grid, c, f_t), grid) for c in sur.centre_runs])
     obj = Objective(data, fit_idx, hold_idx, sur, cfg.n_bins, zeroed_centre)
     base_model = Model(sur, base, trigger_N=f_t)
@@ -931,6 +985,8 @@ def run_loop(cfg: LoopConfig, specimens, log=print) -> LoopResult:
         "seeds": list(cfg.seeds),
         "alpha": cfg.alpha,
         "trigger_force_N": f_t,
+        "measured_diameters_mm": ({nm: g["diameter_mm"] for nm, g in zip(names, given)}
+                                  if measured_diameter else None),
         "null_gate": {"replicates": cfg.null_replicates, "threshold_delta_chi2": threshold,
                       "centre_seeds": sur.n_seeds, "fit_specimens": n_fit,
                       "model_mean_error_over_data_mean_error": math.sqrt(n_fit / sur.n_seeds),

@@ -774,3 +774,54 @@ def summary_from_options(rupture_force: Optional[str] = None,
     if n is not None and n < 1:
         raise DataError(f"--n must be a positive whole number, got {n}")
     return MeasuredSummary(source="command line", n=n, quantities=qs)
+
+
+# --------------------------------------------------------------------------- geometry
+
+def read_geometry(path) -> Dict[str, dict]:
+    """Measured specimen geometry from a CSV/TSV: a ``specimen`` column and a ``diameter``
+    column with its unit in the name (``diameter (mm)``); optional ``axis_a`` and ``axis_b``
+    columns (the axes of an elliptical section, loaded axis first), recorded in the report.
+    Returns {name: {"diameter_mm": ..., "axes_mm": [...]}}."""
+    path = Path(path)
+    lines = [ln for ln in _read_lines(path) if ln.strip() and not ln.lstrip().startswith("#")]
+    if len(lines) < 2:
+        raise DataError(f"{path}: expected a header (specimen, diameter (mm)) and one row per specimen")
+    rows = _split(lines, _guess_delimiter(lines))
+    head = [split_name_unit(c) for c in rows[0]]
+    low = [n.lower() for n, _ in head]
+    try:
+        i_name = next(i for i, n in enumerate(low) if n in ("specimen", "sample", "name", "test id"))
+        i_d = next(i for i, n in enumerate(low) if n.startswith("diameter"))
+    except StopIteration:
+        raise DataError(f"{path}, line 1: needs a 'specimen' column and a 'diameter (mm)' column") from None
+    axes = [i for i, n in enumerate(low) if n.replace(" ", "_") in ("axis_a", "axis_b")]
+    out: Dict[str, dict] = {}
+    for k, row in enumerate(rows[1:], start=2):
+        def length(i):
+            unit = head[i][1]
+            if unit is None:
+                raise DataError(f"{path}, line 1: column '{rows[0][i]}' has no unit; write e.g. "
+                                f"'{head[i][0]} (mm)'")
+            fac = unit_factor(unit, "distance", f"{path}, line 1, column '{rows[0][i]}'")
+            try:
+                v = float(row[i].replace(",", ".")) * fac
+            except (ValueError, IndexError):
+                raise DataError(f"{path}, line {k}: '{rows[0][i]}' is not a number") from None
+            if not v > 0:
+                raise DataError(f"{path}, line {k}: '{rows[0][i]}' must be positive, got {v:g} mm")
+            return v
+        entry = {"diameter_mm": length(i_d)}
+        if len(axes) == 2:
+            entry["axes_mm"] = [length(axes[0]), length(axes[1])]
+        out[row[i_name].strip()] = entry
+    return out
+
+
+def apply_geometry(specimens: Sequence[Specimen], geometry: Dict[str, dict]) -> List[Specimen]:
+    """Attach measured geometry to each specimen by name; every specimen must be listed."""
+    missing = [s.name for s in specimens if s.name not in geometry]
+    if missing:
+        raise DataError(f"no measured geometry for specimen(s) {', '.join(missing)} (listed: "
+                        f"{', '.join(sorted(geometry)) or 'none'}); add a row for each")
+    return [replace(s, geometry=geometry[s.name]) for s in specimens]
