@@ -46,7 +46,8 @@ PLANTED_SPECIMEN = {"none": [], "cortex_stiffness": ["bond.cortex_stiffness_fact
 def _config(cache_dir, **kw):
     return lp.LoopConfig(SCENE, [lp.parse_free("bond.normal_stiffness_per_area=4.0e7:5.2e7")],
                          candidates=CANDIDATES, levels=LEVELS, seeds=(1, 2, 3), level_seeds=2, holdout=1,
-                         cache_dir=str(cache_dir), base_overrides=(STOP,), workers=2, **kw)
+                         cache_dir=str(cache_dir), base_overrides=(STOP,), workers=2,
+                         **{"null_replicates": 60, **kw})
 
 
 def _measured_sets(planted):
@@ -139,7 +140,7 @@ def test_rupture_window_needs_the_fall_not_only_the_peak():
 
     geo = cat.SceneGeometry(15.0, (0.0, 0.0, 7.5), 1, (0.0, 0.0, 15.02), 0.0)
     cfg = _config("unused")
-    d = np.arange(0.0, 6.0, 0.01)
+    d = np.arange(0.0, 6.0, 0.05)   # fewer rows than the 200 bins: the rupture rule sees these samples
     # peak 1 N at 3.9 mm, 50 % fall by 4.0 mm: inside a 5 mm stroke's window (0.84 x 5 = 4.2 mm)
     sharp = np.where(d <= 3.9, d / 3.9, np.maximum(0.5, 1.0 - 5.0 * (d - 3.9)))
     # peak 1 N at 3.0 mm, then a slow decline that reaches the 15 % fall only at 4.5 mm
@@ -207,8 +208,14 @@ def test_planted_seating_toe(sims):
     clean = _loop(sims, _specimens(sims)).report
     r_toe = rep["residual"]["scalars_fit"]["rupture_displacement_mm"]
     r_clean = clean["residual"]["scalars_fit"]["rupture_displacement_mm"]
-    # the measured side moves by exactly d_toe / 2 (the records are sampled every 0.01 mm)
-    assert r_toe["measured"] - r_clean["measured"] == pytest.approx(d_toe / 2, abs=0.02)
+    # Both count displacement from first contact at the trigger force. A clean specimen
+    # crosses it at c (its zero); with the toe it crosses at the same compression c, recorded
+    # at sqrt(2 d_toe c) (c < d_toe / 2). So the measured rupture moves by d_toe / 2 less the
+    # part of the toe below the trigger, sqrt(2 d_toe c) - c (records sampled every 0.01 mm).
+    fit = clean["specimens"]["fit"]
+    c = np.array([clean["contact_zero_mm"][nm] for nm in fit])
+    shift = float(np.mean(d_toe / 2 - (np.sqrt(2 * d_toe * c) - c)))
+    assert r_toe["measured"] - r_clean["measured"] == pytest.approx(shift, abs=0.02)
     # and the base fit, which softens the model towards the toe, does not absorb that shift: the
     # residual (measured - base model) grows. Not by exactly d_toe / 2: the model's deformation
     # at rupture moves with the refitted stiffness (the seeds' first falls jump between peaks).
@@ -249,7 +256,7 @@ def test_cli_writes_report_plots_and_a_loadable_scene(sims, tmp_path):
             "--free", "bond.normal_stiffness_per_area=4.0e7:5.2e7",
             "--effects", "seating_toe,frame_compliance,cortex_stiffness",
             "--levels", "bond.cortex_stiffness_factor=4", "--seeds", "1,2,3", "--level-seeds", "2",
-            "--cache", str(sims), "--verify-runs", "0"]
+            "--cache", str(sims), "--verify-runs", "0", "--null-replicates", "60"]
     assert main(argv) == 0
     rep = json.loads((out / "loop_report.json").read_text())
     for key in ("effect", "parameters", "error_before", "error_after", "candidates"):

@@ -53,7 +53,7 @@ from tdem.loop.effects import apply_chain, estimate_noise_sd
 from tdem.loop.simcache import SimCache
 from tdem.loop.surrogate import CurveSurrogate, build_surrogate, curve_on_grid, design_overrides
 from tdem.measure.curve import (TRIGGER_FRACTION, bin_curve, find_rupture, initial_stiffness, nrmse,
-                                post_peak_drop, zero_at_contact)
+                                first_contact, post_peak_drop, zero_at_contact)
 
 
 # --------------------------------------------------------------------------- configuration
@@ -222,7 +222,7 @@ def recorded(d, f) -> Tuple[np.ndarray, np.ndarray]:
     return d[keep], f[keep]
 
 
-def contact_zeroed(d, f, trigger_N: float) -> Tuple[np.ndarray, np.ndarray]:
+def contact_zeroed(d, f, trigger_N: float, zero_only: bool = False):
     """A curve from first contact on by the trigger rule (tdem.measure.curve.first_contact).
 
     The loop applies it with one absolute trigger force to the measured and
@@ -236,6 +236,8 @@ def contact_zeroed(d, f, trigger_N: float) -> Tuple[np.ndarray, np.ndarray]:
     d, f = d[ok], f[ok]
     if d.size and d[0] > 0 and f[0] >= trigger_N:
         d, f = np.concatenate([[0.0], d]), np.concatenate([[0.0], f])
+    if zero_only:   # where first contact lies on the curve as given (mm)
+        return first_contact(d, f, trigger_N)[1]
     return zero_at_contact(d, f, trigger_N)
 
 
@@ -768,6 +770,7 @@ def _check_rupture_in_range(curves, meas_sc, d_end_mm: float, stop_mm: float, cf
     for (d, f), sc in zip(curves, meas_sc):
         if not sc["rupture_found"]:
             continue
+        d, f = bin_curve(d, f)     # as scalars() found the rupture
         r = find_rupture(d, f, drop_fraction=RUPTURE_DROP)
         d_fall = _fall_displacement(d, f, r)
         if d_fall > d_end_mm + 1e-9 and (worst is None or d_fall > worst[1]):
@@ -812,6 +815,7 @@ def run_loop(cfg: LoopConfig, specimens, log=print) -> LoopResult:
     # displacement from the same trigger force (2 % of the mean measured peak unless given).
     f_t = cfg.trigger_N if cfg.trigger_N is not None else TRIGGER_FRACTION * float(
         np.mean([bin_curve(d, f)[1].max() for d, f in curves]))
+    zeros = [contact_zeroed(d, f, f_t, zero_only=True) for d, f in curves]
     curves = [contact_zeroed(d, f, f_t) for d, f in curves]
     for nm, (d, f) in zip(names, curves):
         if d.size < 3:
@@ -985,6 +989,7 @@ def run_loop(cfg: LoopConfig, specimens, log=print) -> LoopResult:
         "seeds": list(cfg.seeds),
         "alpha": cfg.alpha,
         "trigger_force_N": f_t,
+        "contact_zero_mm": {nm: float(z) for nm, z in zip(names, zeros)},
         "measured_diameters_mm": ({nm: g["diameter_mm"] for nm, g in zip(names, given)}
                                   if measured_diameter else None),
         "null_gate": {"replicates": cfg.null_replicates, "threshold_delta_chi2": threshold,

@@ -1,0 +1,104 @@
+"""Planted cases for tdem loop on the analytic stand-in simulator of tests/test_loop_analytic.py.
+
+Usage (from the repository root):
+
+    python docs/loop_cases/analytic_cases.py [--null N] [--coverage N] [--replicates B]
+
+For each case: what was planted, what the loop named, the fitted size with its 95 %
+basic-bootstrap interval, and (``--coverage N``) over N datasets (new packings, diameters
+and noise each time) how often the named effect was the planted one and how often its
+interval covered the planted size. ``--null N`` runs N datasets with nothing planted and
+counts false discoveries. Prints a markdown table (docs/loop.md, "Planted cases").
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT / "tests"))
+sys.path.insert(0, str(ROOT))
+
+import test_loop_analytic as t  # noqa: E402
+from tdem.loop import effects as fx  # noqa: E402
+from tdem.loop import loop as lp  # noqa: E402
+
+lp.SimCache = t.FakeCache
+
+CASES = [
+    ("nothing", dict(), None, None),
+    ("frame compliance 0.3 mm/N", dict(chain=[(fx.FrameCompliance(), {"k_frame_N_per_mm": 1 / 0.3})]),
+     "frame_compliance", ("compliance_mm_per_N", 0.3)),
+    ("frame compliance 0.15 mm/N", dict(chain=[(fx.FrameCompliance(), {"k_frame_N_per_mm": 1 / 0.15})]),
+     "frame_compliance", ("compliance_mm_per_N", 0.15)),
+    ("seating toe 0.4 mm", dict(chain=[(fx.SeatingToe(), {"d_toe_mm": 0.4})]), "seating_toe", ("d_toe_mm", 0.4)),
+    ("cortex stiffness x 3", dict(planted=["bond.cortex_stiffness_factor=3"]), "cortex_stiffness",
+     ("bond.cortex_stiffness_factor", 3.0)),
+    ("strength scatter 0.3", dict(planted=["bond.strength_scatter=0.3"]), "strength_scatter",
+     ("bond.strength_scatter", 0.3)),
+    ("frame 0.3 mm/N + toe 0.3 mm", dict(chain=[(fx.FrameCompliance(), {"k_frame_N_per_mm": 1 / 0.3}),
+                                               (fx.SeatingToe(), {"d_toe_mm": 0.3})]), None, None),
+    ("load-cell gain F (1 + 0.15 F / 1 N) (not in the catalogue)", dict(gain=0.15), None, None),
+]
+
+
+def dataset(k, kw):
+    seeds = range(11 + 6 * k, 17 + 6 * k)
+    return t.specimens(seeds=seeds, rng_seed=100 + k, **kw)
+
+
+def run(specs, B):
+    return lp.run_loop(t.config(null_replicates=B), specs, log=lambda *a: None).report
+
+
+def describe(rep):
+    if not rep["effect"]:
+        why = rep.get("withheld") or rep["leftover"]["verdict"]
+        return "nothing", why
+    out = []
+    for k, p in rep["parameters"].items():
+        iv = p["bootstrap"]["interval"]
+        out.append(f"{k} = {p['value']:.3g} ({iv[0]:.3g} - {iv[1]:.3g}) {p['unit']}")
+    extra = f"; second: {rep['second_effect']['name']}" if rep.get("second_effect") else ""
+    return rep["effect"], "; ".join(out) + extra + f"; residual: {rep['leftover']['verdict']}"
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--null", type=int, default=20)
+    ap.add_argument("--coverage", type=int, default=10)
+    ap.add_argument("--replicates", type=int, default=100)
+    a = ap.parse_args()
+    t0 = time.perf_counter()
+    print("| planted | named (dataset 0) | size, 95 % interval (dataset 0) | named right / covered over datasets |")
+    print("| --- | --- | --- | --- |")
+    for label, kw, truth_name, truth in CASES:
+        n = a.null if truth_name is None and label == "nothing" else (a.coverage if truth else 1)
+        named, covered, first = 0, 0, None
+        for k in range(n):
+            rep = run(dataset(k, kw), a.replicates)
+            if first is None:
+                first = describe(rep)
+            if truth_name is None and label == "nothing":
+                named += rep["effect"] is None
+            elif truth:
+                if rep["effect"] == truth_name:
+                    named += 1
+                    lo, hi = rep["parameters"][truth[0]]["bootstrap"]["interval"]
+                    covered += lo <= truth[1] <= hi
+        if label == "nothing":
+            tally = f"nothing added in {named} of {n}"
+        elif truth:
+            tally = f"{named} of {n} named, {covered} of {named} intervals cover {truth[1]:g}"
+        else:
+            tally = "-"
+        print(f"| {label} | {first[0]} | {first[1]} | {tally} |", flush=True)
+    print(f"\n{time.perf_counter() - t0:.0f} s")
+
+
+if __name__ == "__main__":
+    main()
