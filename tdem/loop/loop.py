@@ -927,14 +927,18 @@ def run_loop(cfg: LoopConfig, specimens, log=print) -> LoopResult:
             best = min(tied, key=lambda r: r[judge])
         winner = next(c for c in cands if c.name == best["name"])
         tied = [r["name"] for r in tied if r["name"] != best["name"]]
+        # A base fit pinned to a bound is what a missing effect does (a toe softens it); the
+        # effect explains it when its refit brings the base parameters inside their range.
+        # If the refit is pinned too, the effect may stand in for the missing range instead.
         base_stuck = [q for q in fits[winner.name].at_bound if any(q == b.name for b in base)]
-        if stuck or base_stuck:
-            names_b = sorted(set(stuck) | set(base_stuck))
-            withheld = (f"{winner.name} passes the gate, but base parameter(s) {', '.join(names_b)} "
-                        f"sit at a bound of their range: an effect found while the base fit is stuck "
-                        f"may stand in for the missing range; widen --free and run again")
+        if base_stuck:
+            withheld = (f"{winner.name} passes the gate, but with it base parameter(s) "
+                        f"{', '.join(base_stuck)} still sit at a bound of their range: the effect may "
+                        f"stand in for the missing range; widen --free and run again")
             log(f"not added: {withheld}")
             winner = None
+        elif stuck:
+            log(f"with {winner.name} the base parameter(s) {', '.join(stuck)} come inside their range")
     final = fits[winner.name] if winner else None
     intervals = None
     second = None
@@ -997,6 +1001,7 @@ def run_loop(cfg: LoopConfig, specimens, log=print) -> LoopResult:
                       "model_mean_error_over_data_mean_error": math.sqrt(n_fit / sur.n_seeds),
                       "base_residual_p_value": p_structured},
         "at_bound": stuck,
+        "at_bound_with_effect": (list(fits[winner.name].at_bound) if winner else None),
         "withheld": withheld,
         "leftover": leftover,
         "second_effect": second,

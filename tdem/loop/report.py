@@ -212,8 +212,10 @@ def markdown(rep: dict) -> str:
               + ", ".join(f"{k} = {v['value']:.4g} {v['unit']}" for k, v in se["parameters"].items())
               + "); not written into improved_scene.toml (one effect per loop: add it and run again).", ""]
     if rep.get("at_bound"):
-        L += ["**Base fit stuck**: " + ", ".join(rep["at_bound"]) + " at a bound of its range; "
-              "widen the range (--free KEY=LO:HI) and run again before reading any effect.", ""]
+        L += ["**Base fit stuck**: " + ", ".join(rep["at_bound"]) + " at a bound of its range"
+              + (f"; with {rep['effect']} it comes inside (the effect explains what pinned it)."
+                 if rep["effect"] else "; widen the range (--free KEY=LO:HI) and run again before "
+                 "reading any effect."), ""]
     ng = rep.get("null_gate")
     if ng:
         L += [f"Null gate: {ng['replicates']} parametric-bootstrap replicates of the fitted base model "
