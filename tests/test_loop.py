@@ -8,8 +8,10 @@ the model) with and without two planted in-specimen effects: 33 runs. Each
 test then builds specimens from those curves with diameter scatter (sd
 0.2 mm) and load-cell noise (sd 0.01 N, about 1 % of the peak), plants at
 most one effect the loop is not told about, and checks that the loop names
-it, recovers its parameter within the stated tolerance and cuts the error -
-and adds nothing when nothing was planted.
+it, recovers its parameter within the stated tolerance with a 95 % interval
+that covers it and cuts the error, adds nothing when nothing was planted,
+withholds an effect while the improved model is pinned to a bound, and names
+no wrong effect where it cannot find the planted one.
 """
 from __future__ import annotations
 
@@ -80,9 +82,18 @@ def _loop(cache_dir, specimens):
 
 def _assert_error_cut(rep):
     before, after = rep["error_before"], rep["error_after"]
-    for part in ("fit", "holdout"):
-        assert after[part]["curve_nrmse"] < before[part]["curve_nrmse"], part
+    assert after["fit"]["curve_nrmse"] < before["fit"]["curve_nrmse"]
+    # Held out: the loop's standardised chi2 of the held-out specimen. (Its curve NRMSE is
+    # dominated by the one packing's own breakage after the peak, and since both curves start
+    # at the trigger force the toe's start no longer weighs in: 0.186 before and after.)
+    win = next(c for c in rep["candidates"] if c["name"] == rep["effect"])
+    assert win["holdout_chi2"] < rep["base"]["holdout_chi2"]
     assert abs(after["fit"]["rupture_force_error_N"]) <= abs(before["fit"]["rupture_force_error_N"]) + 0.02
+
+
+def _assert_covers(rep, key, truth):
+    lo, hi = rep["parameters"][key]["bootstrap"]["interval"]
+    assert lo <= truth <= hi, (rep["parameters"][key]["value"], lo, hi)
 
 
 # --------------------------------------------------------------------------- cheap parts
@@ -201,25 +212,24 @@ def test_planted_seating_toe(sims):
     rep = _loop(sims, _specimens(sims, chain=chain)).report
     assert rep["effect"] == "seating_toe"
     assert rep["parameters"]["d_toe_mm"]["value"] == pytest.approx(d_toe, rel=0.2)   # stated tolerance 20 %
+    _assert_covers(rep, "d_toe_mm", d_toe)
     _assert_error_cut(rep)
-    # The toe moves the deformation at rupture by d_toe / 2. On its own the sign of the residual
-    # says little: the packings' deformation at rupture scatters by ~0.5 mm. So compare with the
-    # same specimens (packings, diameters, noise) without the toe: the specimens' scatter cancels.
+    # The toe moves first contact. Compare with the same specimens (packings, diameters,
+    # noise) without the toe.
     clean = _loop(sims, _specimens(sims)).report
-    r_toe = rep["residual"]["scalars_fit"]["rupture_displacement_mm"]
-    r_clean = clean["residual"]["scalars_fit"]["rupture_displacement_mm"]
-    # Both count displacement from first contact at the trigger force. A clean specimen
-    # crosses it at c (its zero); with the toe it crosses at the same compression c, recorded
-    # at sqrt(2 d_toe c) (c < d_toe / 2). So the measured rupture moves by d_toe / 2 less the
-    # part of the toe below the trigger, sqrt(2 d_toe c) - c (records sampled every 0.01 mm).
+    # Both count displacement from first contact at the trigger force (2 % of the mean peak).
+    # With the toe the force reaches it later, on the toe's slow quadratic start: every toe
+    # specimen's zero lies beyond the same packing's clean zero c, by at least the noise-free
+    # sqrt(2 d_toe c) - c less 0.02 mm (noise of half the trigger force on that flat start
+    # makes the last bin below the trigger fall later still). What is left of the toe after
+    # the trigger, d_toe / 2 - (sqrt(2 d_toe c) - c) ~ 0.1 mm on the measured rupture, is
+    # below what the paired comparison can show: the same packing with another noise draw at
+    # its flat top ruptures up to 0.15 mm apart on these 0.01 mm records (before the trigger
+    # zero the shift was the whole d_toe / 2 and was checked here).
     fit = clean["specimens"]["fit"]
     c = np.array([clean["contact_zero_mm"][nm] for nm in fit])
-    shift = float(np.mean(d_toe / 2 - (np.sqrt(2 * d_toe * c) - c)))
-    assert r_toe["measured"] - r_clean["measured"] == pytest.approx(shift, abs=0.02)
-    # and the base fit, which softens the model towards the toe, does not absorb that shift: the
-    # residual (measured - base model) grows. Not by exactly d_toe / 2: the model's deformation
-    # at rupture moves with the refitted stiffness (the seeds' first falls jump between peaks).
-    assert r_toe["residual"] - r_clean["residual"] > 0
+    z = np.array([rep["contact_zero_mm"][nm] for nm in fit])
+    assert np.all(z - c >= np.sqrt(2 * d_toe * c) - c - 0.02), (z, c)
 
 
 def test_planted_frame_compliance(sims):
@@ -227,22 +237,34 @@ def test_planted_frame_compliance(sims):
     rep = _loop(sims, _specimens(sims, chain=chain)).report
     assert rep["effect"] == "frame_compliance"
     assert rep["parameters"]["compliance_mm_per_N"]["value"] == pytest.approx(0.5, rel=0.25)
+    _assert_covers(rep, "compliance_mm_per_N", 0.5)
     _assert_error_cut(rep)
 
 
-def test_planted_cortex_stiffness(sims):
+def test_planted_cortex_stiffness_waits_for_a_wider_range(sims):
+    # Cortex bonds 3x stiffer drive the base stiffness to the upper bound of 4.0e7-5.2e7 N/m^3,
+    # with the cortex factor too. cortex_stiffness passes the gate, but while the improved
+    # model is pinned it may stand in for the missing range: withheld, and the report says
+    # which bound to widen (the issue: "base stiffness at its upper bound ... unflagged").
     rep = _loop(sims, _specimens(sims, planted="cortex_stiffness")).report
-    assert rep["effect"] == "cortex_stiffness"
-    # planted 3; the surrogate is linear between the design levels 1 and 4: tolerance 35 %
-    assert rep["parameters"]["bond.cortex_stiffness_factor"]["value"] == pytest.approx(3.0, rel=0.35)
-    _assert_error_cut(rep)
+    assert rep["at_bound"] == ["bond.normal_stiffness_per_area"]
+    assert rep["effect"] is None
+    assert rep["withheld"].startswith("cortex_stiffness passes the gate")
+    assert "bond.normal_stiffness_per_area" in rep["withheld"] and "widen --free" in rep["withheld"]
+    best = next(c for c in rep["candidates"] if c["name"] == "cortex_stiffness")
+    assert best["significant"]
 
 
-def test_planted_strength_scatter(sims):
+def test_planted_strength_scatter_is_not_misattributed(sims):
+    # CV 0.45 on five specimens: the base fit (stiffness at 4.0e7) already fits within the
+    # null (chi2 ~9 on 12 bins, strength scatter's gain ~5 against a null threshold ~11), so
+    # the calibrated gate adds nothing; what it must not do is name another effect.
     rep = _loop(sims, _specimens(sims, planted="strength_scatter")).report
-    assert rep["effect"] == "strength_scatter"
-    assert rep["parameters"]["bond.strength_scatter"]["value"] == pytest.approx(0.45, rel=0.35)
-    _assert_error_cut(rep)
+    assert rep["effect"] in (None, "strength_scatter")
+    if rep["effect"] is None:
+        assert rep["leftover"]["verdict"] == "the residual is within its null"
+    else:
+        _assert_covers(rep, "bond.strength_scatter", 0.45)
 
 
 def test_cli_writes_report_plots_and_a_loadable_scene(sims, tmp_path):
