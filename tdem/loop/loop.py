@@ -1096,16 +1096,32 @@ def _verify(cfg: LoopConfig, res: LoopResult, base, cache: SimCache, log) -> Non
         if res.objective is not None:
             chi[label] = float(np.sum(res.objective.residual(mean) ** 2))
             entry["chi2"] = chi[label]
+            # the surrogate's prediction for the same packings (each seed's centre run plus the
+            # parameters' response): what the simulation is checked against, seed for seed
+            m = Model(res.surrogate, list(base), win, trigger_N=res.trigger_N)
+            runs_s = m.predict_runs(fit.values)[: len(seeds)]
+            with warnings.catch_warnings():   # grid points past a curve's end stay NaN
+                warnings.simplefilter("ignore", RuntimeWarning)
+                pred = np.nanmean(np.array([curve_on_grid(d, f, res.grid_mm) for d, f in runs_s]), axis=0)
+            chi["surrogate " + label] = float(np.sum(res.objective.residual(pred) ** 2))
+            entry["surrogate_chi2_same_seeds"] = chi["surrogate " + label]
             if res.hold_idx:
                 entry["holdout_chi2"] = float(np.sum(res.objective.residual(mean, holdout=True) ** 2))
         res.report.setdefault("verified", {})[label] = entry
         log(f"verified {label} model with {len(seeds)} simulation(s)"
             + (f": chi2 {chi[label]:.2f}" if label in chi else ""))
-    if cfg.verify_gate and "improved" in chi and not chi["improved"] < chi["base"]:
+    # Agreement: on the same packings the surrogate says the effect improves the fit; the
+    # simulation must say so too. (Where the surrogate itself predicts no gain on those
+    # packings, their own rupture positions dominate and the check cannot judge.)
+    sur_gain = chi.get("surrogate base", 0.0) - chi.get("surrogate improved", 0.0)
+    if "improved" in chi:
+        res.report["verified_gain"] = {"simulated": chi["base"] - chi["improved"], "surrogate_same_seeds": sur_gain}
+    if cfg.verify_gate and "improved" in chi and sur_gain > 0 and not chi["improved"] < chi["base"]:
         why = (f"the simulated check disagrees with the surrogate: simulated with seeds {seeds}, the "
                f"improved model ({res.winner.name}) fits the fit set worse than the base model "
-               f"(chi2 {chi['improved']:.2f} against {chi['base']:.2f}; the surrogate predicted "
-               f"{res.final_fit.chi2:.2f} against {res.base_fit.chi2:.2f}), so it is not added")
+               f"(chi2 {chi['improved']:.2f} against {chi['base']:.2f}), where the surrogate predicts "
+               f"for the same packings {chi['surrogate improved']:.2f} against {chi['surrogate base']:.2f}, "
+               f"so it is not added")
         log(f"not added: {why}")
         rep = res.report
         rep["withheld"] = why
