@@ -220,7 +220,15 @@ def bending_from_curves(paths, span_m: float, second_moment_m4: float, fit_to_mm
     """One :class:`BendingSpecimen` per measured curve; F is the fitted force at ``fit_to_mm``."""
     out = []
     for s in _m.read_measured(paths):
-        k = curve_bending_stiffness_N_per_m(s.displacement_mm, s.force_N, fit_to_mm)
+        # The record starts at first contact (the trigger force F_t, displacement 0 there). On
+        # a linear branch F = k (d + F_t / k), so F - F_t through the origin has the slope k.
+        # The fit window 0..fit_to counts deflection from zero force, where that line starts:
+        # F_t / k before first contact (one refit with the window moved by it).
+        f_t = s.cut["trigger_force_N"] if s.cut else 0.0
+        k = curve_bending_stiffness_N_per_m(s.displacement_mm, s.force_N - f_t, fit_to_mm)
+        if f_t > 0 and np.isfinite(k) and k > 0:
+            k = curve_bending_stiffness_N_per_m(s.displacement_mm, s.force_N - f_t,
+                                                fit_to_mm - f_t / k * 1e3)
         if not np.isfinite(k):
             raise DataError(f"{s.source_file}: specimen '{s.name}' has fewer than two rows "
                             f"between 0 and {fit_to_mm:g} mm before its peak")
