@@ -389,6 +389,10 @@ def _loading_branch(path, name, d, f, lines, trigger_N: Optional[float],
         raise DataError(f"{path}: specimen '{name}': the trigger force {f_t:.4g} N is not below the "
                         f"peak force {peak:.4g} N; give a smaller trigger (--trigger)")
     start, zero = first_contact(db, fb, f_t)
+    if end + 1 - start < 2:
+        raise DataError(f"{path}, line {lines[min(start, end)]}: specimen '{name}': fewer than two rows "
+                        f"from first contact (trigger {f_t:.4g} N) to the maximum travel; a curve needs "
+                        f"at least two (give a smaller --trigger, or check the distance column)")
     cut = {
         "trigger_force_N": f_t,
         "rows_in_file": int(d.size),
