@@ -225,6 +225,9 @@ def test_effect_is_withdrawn_when_the_simulated_check_disagrees(monkeypatch, tmp
     assert rep["withheld_effect"] == "cortex_stiffness"
     assert "simulated check disagrees" in rep["withheld"]
     assert rep["verified"]["improved"]["chi2"] > rep["verified"]["base"]["chi2"]
+    # what is left is the base model's residual, tested against the base model's null
+    assert rep["leftover"]["chi2"] == rep["base"]["chi2"]
+    assert rep["leftover"]["null_p_value"] == rep["null_gate"]["base_residual_p_value"]
     rp.write_outputs(res, config(), tmp_path)
     assert "simulated check disagrees" in (tmp_path / "report.md").read_text()
 

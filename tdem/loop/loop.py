@@ -1132,6 +1132,11 @@ def _verify(cfg: LoopConfig, res: LoopResult, base, cache: SimCache, log) -> Non
         rep["refit_base_parameters"] = None
         rep["error_after"] = None
         rep["second_effect"] = None
+        # the model stays the base model: its residual, tested against its own null, is left
+        p_base = rep["null_gate"]["base_residual_p_value"]
+        rep["leftover"] = {"chi2": res.base_fit.chi2, "null_p_value": p_base, "structured": p_base < cfg.alpha,
+                           "verdict": ("no catalogue effect explains the residual" if p_base < cfg.alpha
+                                       else "the residual is within its null")}
         res.winner = None
         res.final_fit = None
 
