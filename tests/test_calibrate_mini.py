@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-TARGET_N = 0.9
+TARGET_N = 3.8
 
 
 def _prepare(tmp_path):
@@ -23,8 +23,7 @@ def _prepare(tmp_path):
         text = src.read_text()
         text = re.sub(r'^scene = ".*"$', f'scene = "{(ROOT / "scenes" / "orss_mini.toml").as_posix()}"', text,
                       flags=re.M)
-        # stop well past the rupture (~2.1 mm at the centre; later for larger disks) to keep the test short
-        text = text.replace("[study]\n", '[study]\nset = [\'walls.1.stop_displacement="4 mm"\']\n', 1)
+        # the mini segment's 15 % drop comes near 5 mm at the centre (later for larger disks): the full 6 mm
         text = re.sub(r"^target = .*$", f"target = {TARGET_N}", text, flags=re.M)
         (studies / src.name).write_text(text)
     return studies

@@ -236,16 +236,22 @@ def test_effect_is_withdrawn_when_the_simulated_check_disagrees(monkeypatch, tmp
 
 def test_default_free_parameters_are_the_bond_stiffnesses_and_bonding_range():
     free = lp.default_free(SCENE)
-    assert [p.name for p in free] == list(lp.DEFAULT_FREE)
     kn, ks, r = free
     # independent: the mini scene's values are 4.61e7 and 5.21e7 N/m^3 and 1.1, or whatever
     # the scene says now; the rule is x0.75 - x1.33 and a bonding gap half to twice as wide
     import tomllib
     doc = tomllib.loads(open(SCENE).read())["bond"]
     k0 = float(doc["normal_stiffness_per_area"].split()[0])
-    r0 = float(doc["contact_radius_factor"])
     assert (kn.lower, kn.upper) == pytest.approx((0.75 * k0, k0 / 0.75))
-    assert (r.lower, r.upper) == pytest.approx((1 + 0.5 * (r0 - 1), 1 + 2 * (r0 - 1)))
+    if "contact_radius_factor" in doc:
+        assert [p.name for p in free] == list(lp.DEFAULT_FREE)
+        r0 = float(doc["contact_radius_factor"])
+        assert (r.lower, r.upper) == pytest.approx((1 + 0.5 * (r0 - 1), 1 + 2 * (r0 - 1)))
+    else:
+        # the scene gives the bonding range as a count (B/N): that count is freed, 0.8x - 1.25x
+        assert r.name == "bond.target_bonds_per_particle"
+        n0 = float(doc["target_bonds_per_particle"])
+        assert (r.lower, r.upper) == pytest.approx((0.8 * n0, 1.25 * n0))
     assert ks.levels[1] == pytest.approx(float(doc["shear_stiffness_per_area"].split()[0]))
 
 
@@ -264,9 +270,11 @@ def test_cli_without_free_prints_defaults_and_writes_a_complete_report(tmp_path,
     assert main(argv) == 0
     screen = capsys.readouterr().out
     assert "no --free given: fitting the default base parameters bond.normal_stiffness_per_area" in screen
-    assert "bond.contact_radius_factor" in screen and "effect added: none" in screen
+    import tomllib
+    keys = lp.default_free_keys(tomllib.loads(open(SCENE).read()))
+    assert keys[-1] in screen and "effect added: none" in screen
     rep = json.loads((out / "loop_report.json").read_text())
-    assert set(rep["base"]["parameters"]) == set(lp.DEFAULT_FREE)
+    assert set(rep["base"]["parameters"]) == set(keys)
     assert (out / "report.md").stat().st_size > 0 and (out / "curves_after.png").stat().st_size > 0
     # a [calibration] table in the loop configuration chooses the keys instead
     conf = tmp_path / "loop.toml"

@@ -148,6 +148,16 @@ DEFAULT_FREE = ("bond.normal_stiffness_per_area", "bond.shear_stiffness_per_area
                 "bond.contact_radius_factor")
 
 
+def default_free_keys(scene_doc: dict) -> tuple:
+    """DEFAULT_FREE, with the bonding range as the scene gives it: a scene that sets
+    bond.target_bonds_per_particle (the range then follows from the count) frees that."""
+    bond = scene_doc.get("bond", {})
+    if "target_bonds_per_particle" in bond and "contact_radius_factor" not in bond:
+        return tuple("bond.target_bonds_per_particle" if k == "bond.contact_radius_factor" else k
+                     for k in DEFAULT_FREE)
+    return DEFAULT_FREE
+
+
 def default_free(scene_path, keys: Optional[Sequence[str]] = None, base_overrides=()) -> List[cat.FreeParam]:
     """Base parameters to fit when none are declared: the bond stiffnesses and the bonding
     range (or ``keys``), each about the scene's value.
@@ -162,7 +172,7 @@ def default_free(scene_path, keys: Optional[Sequence[str]] = None, base_override
 
     doc = apply_overrides(tomllib.loads(Path(scene_path).read_text()), list(base_overrides), str(scene_path))
     out = []
-    for key in (keys if keys is not None else DEFAULT_FREE):
+    for key in (keys if keys is not None else default_free_keys(doc)):
         raw = _scene_value(doc, key)
         try:
             ref = float(raw.split()[0]) if isinstance(raw, str) else float(raw)
