@@ -64,7 +64,12 @@ def test_paper_stalk_has_the_papers_counts_and_steps_on_cpu():
     b = sim.bonds()
     counts = bond_statistics(np.stack([b.i, b.j], axis=1), sim.n_particles, sim.assembly.region)
     assert counts["bonds_per_particle"] == pytest.approx(4.60, abs=0.05)
-    assert counts["n_bonds_cortex_pith"] > 0.05 * counts["n_bonds"]
+    # the pith fills up to and between the cortex spheres: every cortex sphere is bonded to it
+    reg = sim.assembly.region
+    cortex_pith = (reg[b.i] == 1) & (reg[b.j] == 2) | (reg[b.i] == 2) & (reg[b.j] == 1)
+    assert counts["n_bonds_cortex_pith"] == int(np.count_nonzero(cortex_pith))
+    ends = np.concatenate([b.i[cortex_pith], b.j[cortex_pith]])
+    assert np.all(np.isin(np.flatnonzero(reg == 1), ends))
     # every bonded pair lies within the chosen contact radius, brute force on the bond list
     x = sim.positions_m()
     d = np.linalg.norm(x[b.i] - x[b.j], axis=1)

@@ -48,7 +48,9 @@ COMMON = textwrap.dedent("""
     from tdem.scene import load_scene
 
     def mini(backend, precision, steps):
-        scene = load_scene({mini!r}, [f'simulation.backend="{{backend}}"', f'simulation.precision="{{precision}}"'])
+        # no settling: the few hundred steps compared are the platen pressing the stalk
+        scene = load_scene({mini!r}, [f'simulation.backend="{{backend}}"', f'simulation.precision="{{precision}}"',
+                                      'simulation.settle_time=0'])
         sim = Simulation(scene)
         sim.step(steps)
         return sim, dict(arch=sim.arch, steps=sim.steps, force_N=sim.loading_force_N(),
