@@ -30,7 +30,7 @@ from tdem.loop import synthetic as syn
 from tdem.loop.simcache import SimCache
 from tdem.loop.surrogate import build_surrogate
 
-SCENE = "scenes/orss_mini.toml"
+SCENE = "tests/data/loop_mini.toml"   # the earlier mini specimen: see its header
 # Long enough that every measured rupture and its 15 % fall, shifted by a planted chain effect,
 # lie inside the compared window (0.84 x 6 = 5.04 mm): the loop refuses a shorter one.
 STOP = "walls.1.stop_displacement=6 mm"
