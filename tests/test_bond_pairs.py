@@ -98,8 +98,13 @@ def test_contact_radius_factor_for_a_target_count():
         f = contact_radius_factor_for(x, r, target)
         got = len(find_bond_pairs(x, r, f)) / len(r)
         assert target <= got < target + 0.05
-        # the factor is the smallest that reaches it: a hair less falls short
-        assert len(find_bond_pairs(x, r, f - 2e-4)) / len(r) < target
+        # brute force: the factor sits midway between the k-th and the next pair's d / (r_i + r_j),
+        # so the last pair bonded has a margin to the separation limit
+        from scipy.spatial.distance import pdist
+        ratio = np.sort(pdist(x) / pdist(r[:, None], lambda a, b: a[0] + b[0]))
+        k = int(np.ceil(target * len(r)))
+        assert ratio[k - 1] < f < ratio[k]
+        assert f == pytest.approx(0.5 * (ratio[k - 1] + ratio[k]), rel=1e-12)
     with pytest.raises(ValueError, match="bonds per particle"):
         contact_radius_factor_for(x, r, 1000.0)
 

@@ -41,10 +41,14 @@ def test_paper_packing_ships_with_the_scene():
     from tdem.scene import load_scene
 
     scene = load_scene(ROOT / "scenes" / "orss_paper.toml")
-    key = packing_key(scene.bodies[0], scene.simulation.seed)
-    assert (SHIPPED_DIR / f"{key}.npz").is_file() and (SHIPPED_DIR / f"{key}.json").is_file(), (
-        "scenes/packings/ lacks the paper packing for this builder: run "
-        "python benchmarks/prepare_packings.py --seeds 1 --ship")
+    assert scene.bodies[0].release_to_rest
+    grown = load_scene(ROOT / "scenes" / "orss_paper.toml", ["bodies.0.pith.release_to_rest=false"])
+    # the released packing, and the grown one it starts from (for a run without the release)
+    for body in (scene.bodies[0], grown.bodies[0]):
+        key = packing_key(body, scene.simulation.seed)
+        assert (SHIPPED_DIR / f"{key}.npz").is_file() and (SHIPPED_DIR / f"{key}.json").is_file(), (
+            "scenes/packings/ lacks the paper packing for this builder: run "
+            "python benchmarks/prepare_packings.py --seeds 1 --ship")
 
 
 @pytest.mark.slow

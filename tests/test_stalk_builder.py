@@ -409,6 +409,34 @@ def test_past_jamming_the_pith_overlaps_and_reports_it():
     assert dense.info["mean_initial_overlap_m"] > 0.0
 
 
+def test_released_stalk_is_free_of_overlaps_at_the_stalks_size():
+    grown = build_stalk(compressed_body(target_filling_rate=0.42), seed=3, cache_dir=None)
+    rest = build_stalk(compressed_body(target_filling_rate=0.42, release_to_rest=True), seed=3, cache_dir=None)
+    assert grown.info["max_initial_overlap_ratio"] > 0.01   # pre-loaded before the release
+    d = cdist(rest.position, rest.position)
+    np.fill_diagonal(d, np.inf)
+    ratio = (rest.radius[:, None] + rest.radius[None, :] - d) / np.minimum(rest.radius[:, None], rest.radius[None, :])
+    assert ratio.max() < 1e-4                                 # brute force: no pair left pressing
+    # the released stalk grew by its overlaps, and was scaled back to the scene's diameter
+    assert rest.info["released_diameter_m"] > 2 * R1
+    rho = np.hypot(rest.position[:, 0], rest.position[:, 1])
+    assert np.max(rho + rest.radius) == pytest.approx(R1, rel=1e-12)
+    z = rest.position[:, 2]
+    assert 0.5 * (np.min(z - rest.radius) + np.max(z + rest.radius)) == pytest.approx(LENGTH / 2, abs=1e-12)
+    # one scale for every radius, so the same spheres, smaller by it; the filling rate by its cube
+    scale = rest.info["release_scale"]
+    assert scale < 1.0
+    np.testing.assert_allclose(rest.radius, grown.radius * scale, rtol=1e-12)
+    assert rest.info["filling_rate"] == pytest.approx(0.42 * scale**3, abs=0.004)
+    assert rest.info["grown_filling_rate"] == pytest.approx(grown.info["filling_rate"], rel=1e-12)
+    np.testing.assert_array_equal(rest.region, grown.region)
+
+
+def test_release_needs_the_compressed_packing():
+    with pytest.raises(SceneError, match="release_to_rest"):
+        build_stalk(coarse_body(release_to_rest=True), seed=3, cache_dir=None)
+
+
 def test_counts_mode_draws_exact_counts_and_scales_radii_to_the_rate():
     body = compressed_body(small=PithMode(0.45e-3, 0.025e-3, 0.896, count=300),
                            large=PithMode(0.65e-3, 0.025e-3, 0.104, count=35))

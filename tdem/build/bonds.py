@@ -114,9 +114,9 @@ def bond_statistics(pairs, n: int, region=None) -> dict:
 def contact_radius_factor_for(position, radius, target_bonds_per_particle: float, hi: float = 2.0) -> float:
     """The contact radius factor at which the packing has B / N = the target.
 
-    A pair bonds when d / (r_i + r_j) <= factor, so the factor is the k-th
-    smallest such ratio, k = ceil(target x N): exactly k bonds (ties
-    aside), and any smaller factor has fewer. Never below 1, so every
+    A pair bonds when d / (r_i + r_j) <= factor, so any factor from the
+    k-th smallest such ratio (k = ceil(target x N)) up to the next gives
+    exactly k bonds (ties aside); the midpoint of the two is returned. Never below 1, so every
     touching pair is bonded. Raises ValueError when even ``hi`` gives too few.
     """
     x = np.asarray(position, dtype=np.float64)
@@ -131,5 +131,10 @@ def contact_radius_factor_for(position, radius, target_bonds_per_particle: float
         return 1.0
     i, j = pairs[:, 0], pairs[:, 1]
     ratio = np.linalg.norm(x[i] - x[j], axis=1) / (r[i] + r[j])
-    # a hair above the k-th ratio, so the k-th pair passes the d <= factor (r_i + r_j) test despite rounding
-    return float(max(1.0, np.partition(ratio, k - 1)[k - 1] * (1.0 + 1e-12)))
+    if len(ratio) == k:
+        return float(max(1.0, np.max(ratio) * (1.0 + 1e-12)))
+    kth, next_ = np.partition(ratio, [k - 1, k])[[k - 1, k]]
+    # every factor in [k-th, (k+1)-th) gives k bonds; the middle leaves the last bond formed a
+    # margin to the separation limit (the same factor), so a specimen at rest does not part it
+    # at the first nanometre of motion
+    return float(max(1.0, 0.5 * (kth + next_)))

@@ -638,3 +638,67 @@ def pack_compressed(
         "pack_time_s": time.perf_counter() - t0,
         "force_imbalance": float(imbalance),
     }
+
+
+def release_to_rest(
+    position: np.ndarray,
+    radius: np.ndarray,
+    overlap_free: float = 1e-4,
+    max_iterations: int = 20000,
+    progress=None,
+):
+    """Let a packed stalk go, every sphere free and no walls, until its overlaps are gone.
+
+    A pith grown past jamming among fixed cortex spheres is pre-loaded: the
+    moment the cortex and the moulds are gone, it pushes outward. The
+    paper's bonds (88 N/m each) cannot hold that, and any motion at all parts
+    the bonds formed at the edge of the contact radius, which have no margin
+    to the separation limit. Released first, the stalk is at rest when the
+    bonds form: nothing pushes, nothing moves. The relaxation is FIRE on the
+    Hertz repulsion with no confinement; a sphere with no contact left is
+    stopped rather than left to coast away. It ends when the largest overlap
+    over the smaller radius is below ``overlap_free``.
+
+    Returns ``(positions (N, 3), stats)``.
+    """
+    r = np.asarray(radius, dtype=np.float64)
+    n = len(r)
+    t0 = time.perf_counter()
+    if n < 2:
+        return np.array(position, dtype=np.float64), {"release_iterations": 0}
+    unit = float(np.median(r))
+    x = np.array(position, dtype=np.float64) / unit
+    x_start = x.copy()
+    rs = r / unit
+    movable = np.ones(n, bool)
+    v = np.zeros_like(x)
+    fire = _Fire(dt_max=0.5)
+    skin = 0.4 * float(rs.min())
+    x_ref = None
+    largest = math.inf
+    it = 0
+    for it in range(1, max_iterations + 1):
+        if x_ref is None or 2.0 * float(np.sqrt(np.max(np.einsum("ij,ij->i", x - x_ref, x - x_ref)))) > skin:
+            cand = pairs_within(x, rs, 1.0, skin, sort=False)
+            pairs = _PairList(cand, rs, n)
+            pi, pj = cand[:, 0], cand[:, 1]
+            x_ref = x.copy()
+        f, delta, _ = _hertz_forces(pairs.b, pairs.bt, pi, pj, x, rs, movable)
+        largest = float(np.max(delta / np.minimum(rs[pi], rs[pj]))) if delta.size else 0.0
+        if largest < overlap_free:
+            break
+        v = fire.advance(x, v, f)
+        v[~np.any(f != 0.0, axis=1)] = 0.0
+        if progress is not None and it % 500 == 0:
+            progress(it, 1.0, largest)
+    if largest >= overlap_free:
+        raise PackingFailed(
+            f"the released stalk still overlaps by {largest:.3g} of a radius after {max_iterations} iterations",
+            largest, it)
+    moved = np.sqrt(np.einsum("ij,ij->i", x - x_start, x - x_start)) * unit
+    return x * unit, {
+        "release_iterations": it,
+        "release_time_s": time.perf_counter() - t0,
+        "release_max_displacement_m": float(moved.max()),
+        "release_mean_displacement_m": float(moved.mean()),
+    }

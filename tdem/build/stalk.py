@@ -74,6 +74,7 @@ import numpy as np
 from tdem.build.bonds import find_bond_pairs
 from tdem.build.cache import cache_key, cached
 from tdem.build.pith import (
+    release_to_rest,
     PackingFailed,
     PithRegion,
     draw_bimodal_radii,
@@ -197,6 +198,9 @@ def _validate(body: StalkBody) -> None:
     if _into_cortex(body) and body.packing != "compressed":
         raise SceneError(f"{_where('pith.into_cortex')}: a pith that reaches into the cortex is built by "
                          "packing = \"compressed\" only; set that too, or remove into_cortex")
+    if body.release_to_rest and body.packing != "compressed":
+        raise SceneError(f"{_where('pith.release_to_rest')}: only a compressed pith is pre-loaded and needs "
+                         "releasing; set packing = \"compressed\" too, or remove release_to_rest")
     if body.packing == "compressed" and a != b:
         raise SceneError(f"{_where('pith.packing')}: the compressed pith is built for circular sections only; "
                          "give diameter instead of axes, or use packing = \"overlap_free\"")
@@ -230,7 +234,13 @@ def _key_inputs(body: StalkBody, seed: int) -> dict:
 
 def packing_key(body: StalkBody, seed: int) -> str:
     """The cache key of this body's packing for ``seed`` (without building it)."""
-    return cache_key(_key_inputs(body, seed))
+    return cache_key(_final_key_inputs(body, seed))
+
+
+def _final_key_inputs(body: StalkBody, seed: int) -> dict:
+    # a released packing is keyed apart from the grown one it starts from (that keeps its key)
+    inputs = _key_inputs(body, seed)
+    return dict(inputs, release_to_rest=True) if body.release_to_rest else inputs
 
 
 def _draw_counted(rng, body: StalkBody):
@@ -325,6 +335,63 @@ def _build_local(body: StalkBody, seed: int, progress=None):
     return arrays, info
 
 
+def _release_local(body: StalkBody, arrays: dict, info: dict, progress=None):
+    """The grown packing let go to rest, recentred and scaled back to the stalk's diameter.
+
+    Released, the pre-loaded stalk grows by its overlaps (the paper scene:
+    about 1 % in diameter). Positions and radii are then scaled by one
+    factor about the stalk's centre, so the outer surface is the scene's
+    diameter again: a scaled packing has the same contacts, all at zero
+    overlap, so it stays at rest; the radii and the filling rate shrink by
+    that factor (cubed for the volume), which the info reports.
+    """
+    t0 = time.perf_counter()
+    a, b = _section_semi_axes(body)
+    length = float(body.length_m)
+    position = np.asarray(arrays["position"], dtype=np.float64)
+    radius = np.asarray(arrays["radius"], dtype=np.float64)
+    region_id = np.asarray(arrays["region"], dtype=np.int8)
+    mode = np.asarray(arrays["mode"], dtype=np.int8)
+    try:
+        x, stats = release_to_rest(position, radius, progress=progress)
+    except PackingFailed as err:
+        raise SceneError(f"{_where('pith.release_to_rest')}: {err}; lower target_filling_rate, "
+                         "or remove release_to_rest") from None
+    rho = np.hypot(x[:, 0], x[:, 1])
+    # the release pushes as much one way as the other: recentre on the section and the length
+    lo, hi = float(np.min(x[:, 2] - radius)), float(np.max(x[:, 2] + radius))
+    x[:, 2] += 0.5 * length - 0.5 * (lo + hi)
+    cx = 0.5 * (np.min(x[:, 0] - radius) + np.max(x[:, 0] + radius))
+    cy = 0.5 * (np.min(x[:, 1] - radius) + np.max(x[:, 1] + radius))
+    x[:, 0] -= cx
+    x[:, 1] -= cy
+    rho = np.hypot(x[:, 0], x[:, 1])
+    released_radius = float(np.max(rho + radius))
+    scale = a / released_radius
+    centre = np.array([0.0, 0.0, 0.5 * length])
+    x = centre + (x - centre) * scale
+    radius = radius * scale
+    r3 = _cortex_radius(body) * scale
+    n_rings = int(round(length / float(body.ring_spacing_m)))
+    inner = PithRegion(a, b, 2.0 * r3, length)
+    out = _geometry_info(body, x, radius, region_id, mode, inner, a, b, r3, n_rings)
+    for k in ("packing", "pith_into_cortex", "pack_force_imbalance", "pack_iterations",
+              "pack_neighbour_rebuilds"):
+        if k in info:
+            out[k] = info[k]
+    out["released_to_rest"] = True
+    out["grown_filling_rate"] = float(info["filling_rate"])
+    out["grown_max_initial_overlap_m"] = float(info["max_initial_overlap_m"])
+    out["grown_mean_initial_overlap_m"] = float(info["mean_initial_overlap_m"])
+    out["released_diameter_m"] = 2.0 * released_radius
+    out["released_length_m"] = hi - lo
+    out["release_scale"] = float(scale)
+    out["pith_radius_scale"] = float(info.get("pith_radius_scale", 1.0)) * scale
+    out.update({k: float(v) for k, v in stats.items()})
+    out["packing_time_s"] = float(info.get("packing_time_s", 0.0)) + time.perf_counter() - t0
+    return {"position": x, "radius": radius, "region": region_id, "mode": mode}, out
+
+
 def _geometry_info(body, position, radius, region_id, mode, region, a, b, r3, n_rings) -> dict:
     volume = (4.0 / 3.0) * math.pi * radius**3
     pith = region_id == REGION_PITH
@@ -409,11 +476,23 @@ def build_stalk(
     _validate(body)
     if body.axis not in ("x", "y", "z"):
         raise SceneError(f"{_where('axis')}: {body.axis!r}; use 'x', 'y' or 'z'")
-    inputs = _key_inputs(body, seed)
-    if body.cache:
-        arrays, info, hit, key = cached(inputs, lambda: _build_local(body, seed, progress), cache_dir)
+    grown_inputs = _key_inputs(body, seed)
+
+    def grown():
+        # the grown packing keeps its own key, so a released build reuses a shipped or cached one
+        if body.cache:
+            return cached(grown_inputs, lambda: _build_local(body, seed, progress), cache_dir)[:2]
+        return _build_local(body, seed, progress)
+
+    inputs = _final_key_inputs(body, seed)
+    if body.release_to_rest:
+        build = lambda: _release_local(body, *grown(), progress)  # noqa: E731
     else:
-        arrays, info = _build_local(body, seed, progress)
+        build = grown
+    if body.cache:
+        arrays, info, hit, key = cached(inputs, build, cache_dir)
+    else:
+        arrays, info = build()
         hit, key = False, cache_key(inputs)
     info = dict(info)
     info["cache_hit"] = bool(hit)

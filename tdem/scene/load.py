@@ -201,6 +201,7 @@ PITH = Table({
     "target_filling_rate": Q("target_filling_rate", "dimensionless", FRACTION_OPEN),
     "packing": C("packing", "overlap_free", "compressed"),
     "into_cortex": B("into_cortex"),
+    "release_to_rest": B("release_to_rest"),
     "small": PITH_MODE,
     "large": PITH_MODE,
 }, "[bodies.pith]")

@@ -118,6 +118,10 @@ class StalkBody:
     # pith centres may come up to the cortex ring's centre line, so the pith fills the
     # pockets between cortex spheres and bonds to them; None: True for "compressed"
     into_cortex: Optional[bool] = None
+    # "compressed" only: after growing, let every sphere go (no cortex held, no moulds)
+    # until no overlap is left, then scale the stalk back to its size, so it is at rest
+    # when the bonds form (tdem.build.pith.release_to_rest)
+    release_to_rest: bool = False
     axes_m: Optional[Tuple[float, float]] = None   # elliptical section (2a, 2b)
     center_m: Vec3 = (0.0, 0.0, 0.0)
     axis: str = "x"                      # stalk axis direction: "x" | "y" | "z"
