@@ -306,6 +306,18 @@ def test_unreachable_fraction_raises_scene_error():
     assert "lower target_solid_fraction" in str(err.value)
 
 
+def test_builder_refuses_pith_fractions_the_loader_refuses():
+    # issue 16: the builder used to renormalise any positive sum (0.6 + 0.6 -> 0.5 / 0.5)
+    # where the loader asks for a sum of 1; both now ask StalkBody.pith_fraction_error
+    body = coarse_body(small=PithMode(0.45e-3, 0.05e-3, 0.6), large=PithMode(0.65e-3, 0.05e-3, 0.6))
+    with pytest.raises(SceneError, match=r"key 'pith'.*= 1\.2; the two fractions must sum to 1") as err:
+        build_stalk(body, seed=1, cache_dir=None)
+    assert "\n" not in str(err.value)
+    assert "small.fraction = 0.5, large.fraction = 0.5" in str(err.value)   # the fix, spelled out
+    assert body.pith_fraction_error() in str(err.value)
+    assert coarse_body().pith_fraction_error() is None
+
+
 def test_pith_too_small_raises_scene_error():
     with pytest.raises(SceneError, match="cortex_thickness"):
         build_stalk(coarse_body(diameter_m=6e-3), seed=1, cache_dir=None)

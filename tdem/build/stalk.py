@@ -177,8 +177,9 @@ def _validate(body: StalkBody) -> None:
                 f"{_where(name + '.sd_radius')}: mean - 3 sd must stay positive "
                 f"(mean {m.mean_radius_m * 1e3:.4g} mm, sd {m.sd_radius_m * 1e3:.4g} mm)"
             )
-    if sum(m.fraction for m in modes) <= 0.0:
-        raise SceneError(f"{_where('small.fraction')}: the two pith fractions sum to zero")
+    problem = body.pith_fraction_error()   # the loader's rule, so both accept the same scenes
+    if problem:
+        raise SceneError(f"{_where('pith')}: {problem}")
     r_big = max(m.mean_radius_m + 3.0 * m.sd_radius_m for m in modes if m.fraction > 0.0)
     pith_half_width = min(a, b) - 2.0 * r3
     if pith_half_width < 2.0 * r_big or body.length_m < 4.0 * r_big:

@@ -873,10 +873,9 @@ def _check_stalk_geometry(s: StalkBody, path: str, ctx: _Context) -> None:
             raise ctx.fail(_join(path, f"pith.{name}.sd"),
                            f"mean - 3 sd = {(mode.mean_radius_m - 3 * mode.sd_radius_m) * mm:g} mm; "
                            f"pith radii are drawn within mean +- 3 sd and must stay positive")
-    total = s.small.fraction + s.large.fraction
-    if abs(total - 1.0) > 1e-9:
-        raise ctx.fail(_join(path, "pith"),
-                       f"small.fraction + large.fraction = {total:g}; the two fractions must sum to 1")
+    problem = s.pith_fraction_error()
+    if problem:
+        raise ctx.fail(_join(path, "pith"), problem)
     # the pith is the region farther than 2 r3 (one cortex sphere diameter) from the surface
     pith_half_width = outer - 2.0 * r3
     for name, mode in modes:

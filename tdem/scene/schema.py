@@ -127,6 +127,22 @@ class StalkBody:
     overlap_tolerance: float = 0.01
     cache: bool = True
 
+    def pith_fraction_error(self) -> Optional[str]:
+        """Why the two pith fractions are not allowed, or None; key ``pith``.
+
+        The loader and the builder both ask this one rule: the fractions are
+        the two modes' shares of one pith, so they must sum to 1 (a builder
+        that renormalised any positive sum would accept a scene the loader
+        refuses).
+        """
+        total = self.small.fraction + self.large.fraction
+        if abs(total - 1.0) <= 1e-9:
+            return None
+        return (f"small.fraction + large.fraction = {total:g}; the two fractions must sum to 1 "
+                f"(e.g. small.fraction = {self.small.fraction / total:.3g}, "
+                f"large.fraction = {self.large.fraction / total:.3g})" if total > 0 else
+                f"small.fraction + large.fraction = {total:g}; the two fractions must sum to 1")
+
 
 Body = Union[ParticleBody, StalkBody]
 
