@@ -414,7 +414,8 @@ class Recorder:
                 res["rupture_force_N"] = float(rup.force_N)
                 res["rupture_displacement_mm"] = float(rup.displacement_mm)
             try:
-                res["initial_stiffness_N_per_mm"] = float(initial_stiffness(touched[:, 1], touched[:, 2]))
+                res["initial_stiffness_N_per_mm"] = float(initial_stiffness(
+                    touched[:, 1], touched[:, 2], drop_fraction=scene.output.rupture_drop_fraction))
             except ValueError:
                 res["initial_stiffness_N_per_mm"] = None
         # the specimen must be at rest when the platen arrives: bonds broken and kinetic

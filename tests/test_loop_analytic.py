@@ -309,3 +309,67 @@ def test_measured_diameters_are_used_not_fitted(tmp_path):
     with pytest.raises(lp.DataError, match="no measured geometry for specimen.*s16"):
         m.apply_geometry(specs + [syn.Specimen("s16", "", np.arange(3.0), np.arange(3.0))],
                          {"s11": {"diameter_mm": 15.0}})
+
+
+# --------------------------------------------------------------------------- the scene's rupture rule
+
+def two_stage_curve(force_scale=1.0, travel_scale=1.0):
+    """A first peak at 1.2 N that falls by 20 %, a higher one at 1.56 N that falls by 40 %.
+
+    With a rupture drop fraction of 0.15 the rupture is the first peak, with
+    0.25 the second (mm, N; 151 rows, fewer than the 200 bins, so the loop
+    sees the samples themselves)."""
+    u = np.arange(0.0, 6.0 + 1e-9, 0.04)
+    s = np.clip(u - 0.02, 0.0, None) / travel_scale
+    f = np.select([s <= 2.0, s <= 2.08, s <= 3.7467, s <= 3.8667],
+                  [0.6 * s, 1.2 - 3.0 * (s - 2.0), 0.96 + 0.36 * (s - 2.08), 1.56 - 5.2 * (s - 3.7467)],
+                  0.936 + 0.06 * (s - 3.8667))
+    return u, force_scale * f
+
+
+def summary_rupture(scene, d, f):
+    """The rupture that tdem run writes to summary.json for this platen curve and scene."""
+    from types import SimpleNamespace
+
+    from tdem.run import Recorder
+
+    rows = [(0.0, di, fi, 0, 0.0) for di, fi in zip(d, f)]
+    stub = SimpleNamespace(sim=SimpleNamespace(scene=scene, n_bonds=0), curve_rows=rows,
+                           ke_max=0.0, work_J=1.0)
+    s = Recorder._curve_summary(stub)
+    return s["rupture_force_N"], s["rupture_displacement_mm"]
+
+
+def test_loop_finds_the_rupture_of_the_scenes_drop_fraction(tmp_path):
+    # issue 16: a scene with output.rupture_drop_fraction = 0.25 reported one rupture in
+    # summary.json while the loop fitted another (its own 0.15)
+    from dataclasses import replace
+
+    from tdem.scene import load_scene
+
+    text = open(SCENE).read()
+    assert "rupture_drop_fraction = 0.15" in text
+    path = tmp_path / "mini_drop25.toml"
+    path.write_text(text.replace("rupture_drop_fraction = 0.15", "rupture_drop_fraction = 0.25"))
+    scene = load_scene(path, [STOP])
+    default_scene = load_scene(SCENE, [STOP])
+    specs = []
+    for i in range(6):
+        d, f = two_stage_curve(1.0 + 0.02 * i, 1.0 + 0.01 * i)
+        specs.append(syn.Specimen(f"two-stage-{i}", None, d, f))
+    res = lp.run_loop(replace(config(), scene_path=str(path)), specs, log=lambda *a: None)
+    rep = res.report
+    assert rep["rupture_drop_fraction"] == 0.25
+    for sp in specs:
+        f_sum, d_sum = summary_rupture(scene, sp.displacement_mm, sp.force_N)
+        f_old, d_old = summary_rupture(default_scene, sp.displacement_mm, sp.force_N)
+        assert f_sum > 1.2 * f_old and d_sum > d_old + 1.0    # the rule decides which peak it is
+        got = rep["measured_scalars"][sp.name]
+        assert got["rupture_found"]
+        assert got["rupture_force_N"] == pytest.approx(f_sum, rel=1e-9)
+        # the loop counts displacement from first contact, summary.json from the platen's start
+        assert got["rupture_displacement_mm"] + rep["contact_zero_mm"][sp.name] == pytest.approx(d_sum, abs=1e-9)
+    # the model's curves are judged by the same rule (the loop's own scalars of a model curve)
+    d, f = two_stage_curve()
+    assert lp.scalars(d, f, res.rupture_drop_fraction)["rupture_force_N"] == pytest.approx(
+        summary_rupture(scene, d, f)[0], rel=1e-12)

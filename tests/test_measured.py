@@ -325,3 +325,32 @@ def test_units_row_in_parentheses_with_decimal_commas_and_trailing_separator(tmp
     np.testing.assert_allclose(s.force_N, np.array([0.0, 203.9, 407.9]) * G0 / 1000)
     np.testing.assert_allclose(s.displacement_mm, [0.0, 0.1, 0.2])
     np.testing.assert_allclose(s.time_s, [0.0, 0.6, 1.2])
+
+
+def test_cli_measured_takes_the_rupture_rule_from_a_scene(tmp_path):
+    # issue 16: --scene gives tdem measured the scene's output.rupture_drop_fraction, so the
+    # measured ruptures follow the rule of the scene's summary.json; without it, the default
+    from tdem.measure.curve import RUPTURE_DROP_FRACTION, find_rupture
+
+    # a first peak at 3.0 mm that falls by 20 %, a higher one at 4.0 mm that falls by 45 %
+    d = np.round(np.arange(0.0, 5.0 + 0.025, 0.05), 6)
+    f = np.select([d <= 3.0, d <= 3.1, d <= 4.0], [10.0 * d, 30.0 - 60.0 * (d - 3.0), 24.0 + 10.0 * (d - 3.1)],
+                  33.0 - 148.5 * np.minimum(d - 4.0, 0.1))
+    lines = ["Time (s),Distance (mm),Force (N)"] + [f"{di:.3f},{di:.3f},{fi:.4f}" for di, fi in zip(d, f)]
+    curve = tmp_path / "two_peaks.csv"
+    curve.write_text("\n".join(lines) + "\n")
+    scene = tmp_path / "drop25.toml"
+    scene.write_text(Path("scenes/orss_mini.toml").read_text().replace(
+        "rupture_drop_fraction = 0.15", "rupture_drop_fraction = 0.25"))
+    got = {}
+    for label, extra in (("scene", ["--scene", str(scene)]), ("default", [])):
+        out = tmp_path / label
+        assert main(["measured", str(curve), "--out", str(out), *extra]) == 0
+        doc = json.loads((out / "measured_summary.json").read_text())
+        got[label] = (doc["drop_fraction"], doc["specimens"][0]["rupture_force_N"])
+    assert got["scene"][0] == 0.25 and got["default"][0] == RUPTURE_DROP_FRACTION
+    # independent: the rule itself on the curve, at each drop fraction
+    assert got["scene"][1] == pytest.approx(find_rupture(d, f, drop_fraction=0.25).force_N, rel=1e-3)
+    assert got["default"][1] == pytest.approx(find_rupture(d, f, drop_fraction=0.15).force_N, rel=1e-3)
+    assert got["scene"][1] > 1.05 * got["default"][1]
+    assert main(["measured", str(curve), "--scene", str(scene), "--drop-fraction", "0.2"]) == 2

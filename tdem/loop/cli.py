@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import List
 
 from tdem.errors import DataError
+from tdem.measure.curve import RUPTURE_DROP_FRACTION
 
 
 def register(subparsers) -> None:
@@ -49,8 +50,12 @@ def _register_measured(subparsers) -> None:
     p.add_argument("--out", metavar="DIR",
                    help="write measured_summary.json and measured_curves.png "
                         "(or bending_summary.json) here; without it only the screen report")
-    p.add_argument("--drop-fraction", type=float, default=0.15, metavar="X",
-                   help="rupture = first peak after which the force falls by X x peak (default 0.15)")
+    p.add_argument("--drop-fraction", type=float, metavar="X",
+                   help="rupture = first peak after which the force falls by X x peak (default: the "
+                        f"--scene's output.rupture_drop_fraction, else {RUPTURE_DROP_FRACTION:g})")
+    p.add_argument("--scene", metavar="SCENE",
+                   help="take the rupture rule (output.rupture_drop_fraction) from this scene, so the "
+                        "measured ruptures follow the rule of its simulations' summary.json")
     p.add_argument("--trigger", metavar="FORCE",
                    help="first contact: the force that starts each curve, e.g. '5 g' or '0.05 N' "
                         "(default: 2 %% of each specimen's peak force)")
@@ -88,8 +93,7 @@ def run_measured(args) -> int:
         return _run_bending(args)
     from tdem.loop import measured as m
 
-    if not 0.0 < args.drop_fraction < 1.0:
-        raise DataError(f"--drop-fraction must lie between 0 and 1 (exclusive), got {args.drop_fraction}")
+    args.drop_fraction = measured_drop_fraction(args.drop_fraction, args.scene)
     summary_files = [f for f in args.files if Path(f).suffix.lower() in (".toml", ".json")]
     curve_files = [f for f in args.files if f not in summary_files]
     options = [args.rupture_force, args.rupture_displacement, args.peak_force, args.initial_stiffness]
@@ -106,6 +110,20 @@ def run_measured(args) -> int:
     if curve_files:
         return _run_curves(args, m, curve_files)
     return _run_summary(args, m, summary_files, has_options)
+
+
+def measured_drop_fraction(drop_fraction, scene_path) -> float:
+    """The rupture rule of ``tdem measured``: --drop-fraction, or the --scene's, or the default."""
+    if drop_fraction is not None and scene_path is not None:
+        raise DataError("give --drop-fraction X or --scene SCENE (its output.rupture_drop_fraction), not both")
+    if scene_path is not None:
+        from tdem.scene import load_scene
+        return load_scene(scene_path).output.rupture_drop_fraction
+    if drop_fraction is None:
+        return RUPTURE_DROP_FRACTION
+    if not 0.0 < drop_fraction < 1.0:
+        raise DataError(f"--drop-fraction must lie between 0 and 1 (exclusive), got {drop_fraction}")
+    return drop_fraction
 
 
 def parse_trigger(text, where="--trigger"):

@@ -52,15 +52,14 @@ from tdem.loop import catalogue as cat
 from tdem.loop.effects import apply_chain, estimate_noise_sd
 from tdem.loop.simcache import SimCache
 from tdem.loop.surrogate import CurveSurrogate, build_surrogate, curve_on_grid, design_overrides
-from tdem.measure.curve import (TRIGGER_FRACTION, bin_curve, find_rupture, initial_stiffness, nrmse,
-                                first_contact, post_peak_drop, zero_at_contact)
+from tdem.measure.curve import (RUPTURE_DROP_FRACTION, TRIGGER_FRACTION, bin_curve, find_rupture,
+                                initial_stiffness, nrmse, first_contact, post_peak_drop, zero_at_contact)
 
 
 # --------------------------------------------------------------------------- configuration
 
 CENTRE_MOVED = "base parameter (surrogate centre differs from the scene's value)"
 AIC_TIE = 2.0   # AIC units within which candidates count as equally supported
-RUPTURE_DROP = 0.15   # the fall after a peak that makes it a rupture, in measured and model curves
 
 
 @dataclass
@@ -303,19 +302,20 @@ def bin_means(values: np.ndarray, n_bins: int) -> np.ndarray:
 SCALARS = ("rupture_force_N", "rupture_displacement_mm", "initial_stiffness_N_per_mm", "post_peak_drop_N")
 
 
-def scalars(d, f) -> Dict[str, Optional[float]]:
+def scalars(d, f, drop_fraction: float = RUPTURE_DROP_FRACTION) -> Dict[str, Optional[float]]:
     """Rupture point, stiffness and post-peak drop of one curve, found on its binned curve
     (:func:`tdem.measure.curve.bin_curve`: the rule of ``tdem measured``; the model's curves
-    are coarser than the bins and stay as they are)."""
+    are coarser than the bins and stay as they are). ``drop_fraction``: the scene's
+    ``output.rupture_drop_fraction``, so the loop finds the rupture its summary.json reports."""
     d, f = np.asarray(d, float), np.asarray(f, float)
     ok = np.isfinite(f)
     d, f = bin_curve(d[ok], f[ok])
     if d.size < 3:
         return {q: None for q in SCALARS} | {"rupture_found": False}
-    r = find_rupture(d, f, drop_fraction=RUPTURE_DROP)
-    k = initial_stiffness(d, f)
+    r = find_rupture(d, f, drop_fraction=drop_fraction)
+    k = initial_stiffness(d, f, drop_fraction=drop_fraction)
     p = post_peak_drop(d, f, rupture=r) if r is not None else None
-    if r is None:  # no 15 % fall within the stroke: the peak stands in for the rupture point
+    if r is None:  # no such fall within the stroke: the peak stands in for the rupture point
         top = int(np.argmax(f))
         fr, dr = float(f[top]), float(d[top])
     else:
@@ -388,7 +388,7 @@ class Model:
         The model's scalars (rupture force and deformation, ...) are the
         means of these curves' scalars, as the measured ones are the means
         of the specimens' scalars: a mean curve smears the seeds' peaks, and
-        whether it shows a 15 % fall, and where, can jump with a small change
+        whether it shows the rupture fall, and where, can jump with a small change
         of a parameter. The chain maps the samples themselves: interpolating
         them back onto the grid would cut a peak between two grid points.
         """
@@ -610,21 +610,23 @@ def bootstrap_parameters(obj: Objective, model: Model, fit: Fit, n_rep: int, rng
 
 # --------------------------------------------------------------------------- errors and residuals
 
-def mean_scalars(runs: Sequence[Tuple[np.ndarray, np.ndarray]]) -> Dict[str, Optional[float]]:
+def mean_scalars(runs: Sequence[Tuple[np.ndarray, np.ndarray]],
+                 drop_fraction: float = RUPTURE_DROP_FRACTION) -> Dict[str, Optional[float]]:
     """Scalars of several curves (packing seeds), averaged as the measured specimens' are."""
-    each = [scalars(d, f) for d, f in runs]
+    each = [scalars(d, f, drop_fraction) for d, f in runs]
     out = {q: _mean_sd([x[q] for x in each])[0] for q in SCALARS}
     out["rupture_found"] = any(x["rupture_found"] for x in each)
     return out
 
 
 def errors(curve_grid: np.ndarray, data: CurveSet, idx: Sequence[int],
-           measured_scalars: Sequence[dict], runs=None) -> Optional[dict]:
+           measured_scalars: Sequence[dict], runs=None,
+           drop_fraction: float = RUPTURE_DROP_FRACTION) -> Optional[dict]:
     """Model - measured errors. Model scalars: the mean over ``runs`` (per-seed model curves)
     where given, else those of ``curve_grid``; the curve NRMSE is that of ``curve_grid``."""
     if not idx:
         return None
-    ps = mean_scalars(runs) if runs else scalars(data.grid_mm, curve_grid)
+    ps = mean_scalars(runs, drop_fraction) if runs else scalars(data.grid_mm, curve_grid, drop_fraction)
     out: Dict[str, Optional[float]] = {}
     for key, unit in (("rupture_force", "N"), ("rupture_displacement", "mm")):
         q = f"{key}_{unit}"
@@ -640,14 +642,14 @@ def errors(curve_grid: np.ndarray, data: CurveSet, idx: Sequence[int],
     return out
 
 
-def scalar_residuals(runs, idx, measured_scalars) -> dict:
+def scalar_residuals(runs, idx, measured_scalars, drop_fraction: float = RUPTURE_DROP_FRACTION) -> dict:
     """Measured - simulated scalar parts on the mean, with 1-sd uncertainty.
 
     ``runs``: the fitted model's per-seed curves; the simulated value is the
     mean of their scalars and their spread the seed sd.
     """
-    seed_scalars = [scalars(d, f) for d, f in runs]
-    ps = mean_scalars(runs)
+    seed_scalars = [scalars(d, f, drop_fraction) for d, f in runs]
+    ps = mean_scalars(runs, drop_fraction)
     out = {}
     for q in SCALARS:
         m, sd_m = _mean_sd([measured_scalars[i][q] for i in idx])
@@ -680,9 +682,16 @@ class LoopResult:
     surrogate_sd: Optional[np.ndarray] = None      # packing-seed sd of the model curve (N)
     objective: Optional[Objective] = None
     trigger_N: Optional[float] = None
+    rupture_drop_fraction: float = RUPTURE_DROP_FRACTION   # the scene's, for measured and model curves
 
 
-def loading_stop_mm(scene_path, base_overrides):
+def loop_scene(scene_path, base_overrides) -> Tuple[float, cat.SceneGeometry, float]:
+    """Stop displacement (mm), geometry and rupture drop fraction of the scene the loop simulates.
+
+    The drop fraction is the scene's ``output.rupture_drop_fraction``: the
+    loop finds the rupture of measured and simulated curves by the rule
+    that sets the rupture in the simulations' summary.json.
+    """
     from tdem.scene import load_scene
 
     scene = load_scene(scene_path, list(base_overrides))
@@ -691,7 +700,12 @@ def loading_stop_mm(scene_path, base_overrides):
     if w.stop_displacement_m is None:
         raise DataError(f"{scene_path}: the loading wall has no stop_displacement; the loop needs "
                         f"curves of known length (set walls.{geo.loading_wall}.stop_displacement)")
-    return 1e3 * w.stop_displacement_m, geo
+    return 1e3 * w.stop_displacement_m, geo, scene.output.rupture_drop_fraction
+
+
+def loading_stop_mm(scene_path, base_overrides):
+    stop_mm, geo, _ = loop_scene(scene_path, base_overrides)
+    return stop_mm, geo
 
 
 def select_candidates(cfg: LoopConfig, geo, rupture_displacement_mm: float,
@@ -756,20 +770,21 @@ def simulate_design(cfg: LoopConfig, geo, grid, rupture_displacement_mm: float, 
 STROKE_SHARE = 0.84   # share of the model's stroke compared (room for chain effects that shorten it)
 
 
-def _fall_displacement(d, f, rupture) -> float:
-    """Where the force first lies RUPTURE_DROP x the peak below the rupture peak."""
-    after = np.nonzero(f[rupture.index:] <= (1.0 - RUPTURE_DROP) * rupture.force_N)[0]
+def _fall_displacement(d, f, rupture, drop_fraction: float) -> float:
+    """Where the force first lies ``drop_fraction`` x the peak below the rupture peak."""
+    after = np.nonzero(f[rupture.index:] <= (1.0 - drop_fraction) * rupture.force_N)[0]
     return float(d[rupture.index + after[0]]) if after.size else float(d[-1])
 
 
-def _check_rupture_in_range(curves, meas_sc, d_end_mm: float, stop_mm: float, cfg: LoopConfig, geo) -> None:
+def _check_rupture_in_range(curves, meas_sc, d_end_mm: float, stop_mm: float, cfg: LoopConfig, geo,
+                            drop_fraction: float) -> None:
     """Refuse a comparison window that the model's stroke cuts before a measured rupture.
 
     Without the rupture in the window the fit sees only the loading branch,
     where a stiffer specimen behind a softer machine looks the same as the
     reverse: stiffness and frame compliance (or toe) trade off and neither
     is recovered. A rupture is in the window when the peak *and* the fall
-    that makes it a rupture (RUPTURE_DROP x the peak) lie inside it. A
+    that makes it a rupture (``drop_fraction`` x the peak) lie inside it. A
     rule on the peak alone (say, peak below 90 % of the window) refuses a
     late peak whose fall the window holds and accepts a peak whose fall it
     cuts. The fix is a longer stroke, so say which.
@@ -781,15 +796,15 @@ def _check_rupture_in_range(curves, meas_sc, d_end_mm: float, stop_mm: float, cf
         if not sc["rupture_found"]:
             continue
         d, f = bin_curve(d, f)     # as scalars() found the rupture
-        r = find_rupture(d, f, drop_fraction=RUPTURE_DROP)
-        d_fall = _fall_displacement(d, f, r)
+        r = find_rupture(d, f, drop_fraction=drop_fraction)
+        d_fall = _fall_displacement(d, f, r, drop_fraction)
         if d_fall > d_end_mm + 1e-9 and (worst is None or d_fall > worst[1]):
             worst = (r.displacement_mm, d_fall)
     if worst is not None:
         need = math.ceil(2.0 * worst[1] / STROKE_SHARE) / 2.0
         raise DataError(
             f"{cfg.scene_path}: a measured rupture at {worst[0]:.3g} mm falls by "
-            f"{100 * RUPTURE_DROP:.0f} % only at {worst[1]:.3g} mm, but the model's stroke "
+            f"{100 * drop_fraction:.0f} % only at {worst[1]:.3g} mm, but the model's stroke "
             f"(walls.{geo.loading_wall}.stop_displacement = {stop_mm:.3g} mm) lets the loop compare only up "
             f"to {d_end_mm:.3g} mm; set walls.{geo.loading_wall}.stop_displacement to at least {need:g} mm "
             f"(--set) so the fit sees the rupture")
@@ -803,7 +818,7 @@ def run_loop(cfg: LoopConfig, specimens, log=print) -> LoopResult:
     if cfg.holdout < 0 or len(specimens) - cfg.holdout < 2:
         raise DataError(f"--holdout {cfg.holdout} leaves fewer than two of {len(specimens)} "
                         f"specimens for fitting")
-    stop_mm, geo = loading_stop_mm(cfg.scene_path, cfg.base_overrides)
+    stop_mm, geo, drop = loop_scene(cfg.scene_path, cfg.base_overrides)
     names = [s.name for s in specimens]
     curves = [(np.asarray(s.displacement_mm, float), np.asarray(s.force_N, float)) for s in specimens]
     # Measured diameters are used, not fitted: each curve goes to the model's diameter by
@@ -831,12 +846,13 @@ def run_loop(cfg: LoopConfig, specimens, log=print) -> LoopResult:
         if d.size < 3:
             raise DataError(f"specimen '{nm}': fewer than three rows above the trigger force "
                             f"{f_t:.4g} N; is it a compression curve?")
-    meas_sc = [scalars(d, f) for d, f in curves]
+    meas_sc = [scalars(d, f, drop) for d, f in curves]
     if not any(s["rupture_found"] for s in meas_sc):
-        raise DataError("no measured specimen shows a rupture (a fall of 15 % after a peak); "
-                        "the loop needs curves that go past rupture")
+        raise DataError(f"no measured specimen shows a rupture (a fall of {100 * drop:g} % after a peak, "
+                        f"the scene's output.rupture_drop_fraction = {drop:g}); the loop needs curves "
+                        f"that go past rupture")
     d_end = min(min(float(d.max()) for d, _ in curves), STROKE_SHARE * stop_mm)
-    _check_rupture_in_range(curves, meas_sc, d_end, stop_mm, cfg, geo)
+    _check_rupture_in_range(curves, meas_sc, d_end, stop_mm, cfg, geo, drop)
     grid = np.linspace(d_end / cfg.n_grid, d_end, cfg.n_grid)
     data = CurveSet(names, curves, grid, np.array([cell_means(d, f, grid) for d, f in curves]))
     n = len(specimens)
@@ -989,10 +1005,10 @@ def run_loop(cfg: LoopConfig, specimens, log=print) -> LoopResult:
         leftover = {"chi2": base_fit.chi2, "null_p_value": p_structured, "structured": False,
                     "verdict": "the residual is within its null"}
 
-    before = {"fit": errors(base_fit.curve, data, fit_idx, meas_sc, base_fit.runs),
-              "holdout": errors(base_fit.curve, data, hold_idx, meas_sc, base_fit.runs)}
-    after = ({"fit": errors(final.curve, data, fit_idx, meas_sc, final.runs),
-              "holdout": errors(final.curve, data, hold_idx, meas_sc, final.runs)} if final else None)
+    before = {"fit": errors(base_fit.curve, data, fit_idx, meas_sc, base_fit.runs, drop),
+              "holdout": errors(base_fit.curve, data, hold_idx, meas_sc, base_fit.runs, drop)}
+    after = ({"fit": errors(final.curve, data, fit_idx, meas_sc, final.runs, drop),
+              "holdout": errors(final.curve, data, hold_idx, meas_sc, final.runs, drop)} if final else None)
     noise = [estimate_noise_sd(f) for _, f in curves]
     report = {
         "scene": str(cfg.scene_path),
@@ -1003,6 +1019,7 @@ def run_loop(cfg: LoopConfig, specimens, log=print) -> LoopResult:
         "seeds": list(cfg.seeds),
         "alpha": cfg.alpha,
         "trigger_force_N": f_t,
+        "rupture_drop_fraction": drop,
         "contact_zero_mm": {nm: float(z) for nm, z in zip(names, zeros)},
         "measured_diameters_mm": ({nm: g["diameter_mm"] for nm, g in zip(names, given)}
                                   if measured_diameter else None),
@@ -1023,8 +1040,8 @@ def run_loop(cfg: LoopConfig, specimens, log=print) -> LoopResult:
                  "cv_chi2": cv_base,
                  "adequate": _adequate(base_fit.chi2, cfg.n_bins, k_base)},
         "residual": {
-            "scalars_fit": scalar_residuals(base_fit.runs, fit_idx, meas_sc),
-            "scalars_holdout": scalar_residuals(base_fit.runs, hold_idx, meas_sc)
+            "scalars_fit": scalar_residuals(base_fit.runs, fit_idx, meas_sc, drop),
+            "scalars_holdout": scalar_residuals(base_fit.runs, hold_idx, meas_sc, drop)
             if hold_idx else None,
             "mean_curve_N": (data.on_grid[fit_idx].mean(0) - base_fit.curve).tolist(),
             "per_specimen_rms_N": {names[i]: float(np.sqrt(np.nanmean((data.on_grid[i] - base_fit.curve) ** 2)))
@@ -1050,6 +1067,7 @@ def run_loop(cfg: LoopConfig, specimens, log=print) -> LoopResult:
     res.surrogate = sur
     res.objective = obj
     res.trigger_N = f_t
+    res.rupture_drop_fraction = drop
     if cfg.verify_runs > 0:
         _verify(cfg, res, base, cache, log)
     report["timing"]["total_wall_s"] = time.perf_counter() - t0
@@ -1100,8 +1118,8 @@ def _verify(cfg: LoopConfig, res: LoopResult, base, cache: SimCache, log) -> Non
         meas = [res.report["measured_scalars"][n] for n in res.data.names]
         entry = {
             "seeds": seeds,
-            "fit": errors(mean, res.data, res.fit_idx, meas, runs),
-            "holdout": errors(mean, res.data, res.hold_idx, meas, runs),
+            "fit": errors(mean, res.data, res.fit_idx, meas, runs, res.rupture_drop_fraction),
+            "holdout": errors(mean, res.data, res.hold_idx, meas, runs, res.rupture_drop_fraction),
         }
         if res.objective is not None:
             chi[label] = float(np.sum(res.objective.residual(mean) ** 2))
@@ -1203,7 +1221,7 @@ def run_summary_loop(cfg: LoopConfig, summary, log=print) -> dict:
     units.
     """
     t0 = time.perf_counter()
-    stop_mm, geo = loading_stop_mm(cfg.scene_path, cfg.base_overrides)
+    stop_mm, geo, drop = loop_scene(cfg.scene_path, cfg.base_overrides)
     targets = {}
     for q in SUMMARY_TARGETS:
         st = summary.quantities.get(q)
@@ -1220,18 +1238,18 @@ def run_summary_loop(cfg: LoopConfig, summary, log=print) -> dict:
     f_r = targets["rupture_force_N"][0]
     d_r = targets.get("rupture_displacement_mm", (0.5 * stop_mm,))[0]
     cands, base, cache, sur, sim_seconds, n_design_runs = simulate_design(cfg, geo, grid, d_r, f_r, log)
-    seed_sc = [scalars(grid, c) for c in sur.centre_runs]
+    seed_sc = [scalars(grid, c, drop) for c in sur.centre_runs]
     sig = {}
     for q, (m, sd, n) in targets.items():
         _, sd_s = _mean_sd([x[q] for x in seed_sc])
         sig[q] = math.sqrt(sd ** 2 / n + (sd_s or 0.0) ** 2 / sur.n_seeds)
 
     def resid(runs):
-        sc = mean_scalars(runs)
+        sc = mean_scalars(runs, drop)
         return np.array([(sc[q] - targets[q][0]) / sig[q] if sc[q] is not None else 10.0 for q in targets])
 
     def describe_fit(model, values, chi2):
-        sc = mean_scalars(model.predict_runs(values))
+        sc = mean_scalars(model.predict_runs(values), drop)
         return {"predicted": {q: sc[q] for q in targets}, "chi2": chi2}
 
     base_model = Model(sur, base)
@@ -1273,6 +1291,7 @@ def run_summary_loop(cfg: LoopConfig, summary, log=print) -> dict:
         "mode": "summary statistics",
         "source": summary.source,
         "scene": str(cfg.scene_path),
+        "rupture_drop_fraction": drop,
         "base_overrides": list(cfg.base_overrides),
         "targets": {q: {"mean": m, "sd": sd, "n": n, "sigma_of_mean_and_seeds": sig[q]}
                     for q, (m, sd, n) in targets.items()},

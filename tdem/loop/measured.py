@@ -67,8 +67,8 @@ from typing import Dict, Iterable, List, Optional, Sequence, Tuple
 import numpy as np
 
 from tdem.errors import DataError
-from tdem.measure.curve import (TRIGGER_FRACTION, bin_curve, find_rupture, first_contact,
-                                initial_stiffness)
+from tdem.measure.curve import (RUPTURE_DROP_FRACTION, TRIGGER_FRACTION, bin_curve, find_rupture,
+                                first_contact, initial_stiffness)
 
 G0 = 9.80665  # standard gravity, m/s^2: gram-force and kilogram-force
 
@@ -574,7 +574,7 @@ def read_measured(paths: Iterable, frame=None, trigger_N: Optional[float] = None
     return out
 
 
-def analyse(spec: Specimen, drop_fraction: float = 0.15) -> dict:
+def analyse(spec: Specimen, drop_fraction: float = RUPTURE_DROP_FRACTION) -> dict:
     """Per-specimen figures for ``measured_summary.json``.
 
     Rupture and initial stiffness are found on the binned curve

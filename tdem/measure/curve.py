@@ -56,6 +56,10 @@ import numpy as np
 
 
 TRIGGER_FRACTION = 0.02   # default trigger force, share of the peak force
+# default rupture rule: the fall after a peak, share of that peak, that makes it a rupture. The
+# one default of tdem run (output.rupture_drop_fraction), tdem measured and tdem loop; a scene
+# that sets its own value gives it to all three
+RUPTURE_DROP_FRACTION = 0.15
 BIN_COUNT = 200           # displacement bins over a curve's travel before rupture detection
 
 
@@ -104,7 +108,7 @@ def _running_median(x: np.ndarray, window: int) -> np.ndarray:
 def find_rupture(
     displacement_mm,
     force_N,
-    drop_fraction: float = 0.15,
+    drop_fraction: float = RUPTURE_DROP_FRACTION,
     min_force_fraction: float = 0.2,
     median_window: int = 1,
     noise_factor: float = 8.0,
@@ -197,7 +201,7 @@ def initial_stiffness(
     lo_fraction: float = 0.10,
     hi_fraction: float = 0.60,
     band_fraction: float = 0.25,
-    drop_fraction: float = 0.15,
+    drop_fraction: float = RUPTURE_DROP_FRACTION,
     min_points: int = 4,
 ) -> float:
     """Slope of the linear-elastic stage in N/mm (rule in the module docstring).
@@ -245,7 +249,7 @@ def post_peak_drop(
     displacement_mm,
     force_N,
     rupture: Optional[Rupture] = None,
-    drop_fraction: float = 0.15,
+    drop_fraction: float = RUPTURE_DROP_FRACTION,
 ) -> Optional[PostPeakDrop]:
     """Describe the fall after the rupture peak (``None`` without a rupture).
 

@@ -12,6 +12,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Optional, Tuple, Union
 
+from tdem.measure.curve import RUPTURE_DROP_FRACTION
+
 Vec3 = Tuple[float, float, float]
 
 
@@ -191,7 +193,7 @@ class Wall:
 @dataclass(frozen=True)
 class OutputConfig:
     # a drop of at least this fraction of the peak force after a peak marks rupture
-    rupture_drop_fraction: float = 0.15
+    rupture_drop_fraction: float = RUPTURE_DROP_FRACTION
     # warn when peak kinetic energy / platen work exceeds this
     quasi_static_warning_ratio: float = 0.05
     snapshots: int = 0
