@@ -156,7 +156,7 @@ def test_changed_levels_refuse_to_mix_into_old_results(study_file, tmp_path):
     out = tmp_path / "out"
     run_study(study_file, out, runner=ok_runner, progress=False)
     study_file.write_text(STUDY.replace("high = 1.0", "high = 1.2"))
-    with pytest.raises(DataError, match="different scene or overrides"):
+    with pytest.raises(DataError, match="different scene, overrides or engine"):
         run_study(study_file, out, runner=ok_runner, progress=False)
 
 
@@ -238,3 +238,83 @@ def test_other_study_in_same_folder_is_refused(study_file, tmp_path):
     other.write_text(STUDY.replace('code = "S"', 'code = "T"'))
     with pytest.raises(DataError, match="other factors"):
         run_study(other, out, runner=ok_runner, progress=False)
+
+
+# --------------------------------------------------------------------------- the run key (issue 16)
+
+PARTICLE_SCENE = """\
+[simulation]
+duration = 0.01
+[materials.glass]
+density = 2800
+poisson = 0.2
+shear_modulus = 2.0e10
+[[interactions]]
+materials = ["glass", "glass"]
+restitution = 0.5
+static_friction = 0.3
+[[bodies]]
+kind = "particles"
+material = "glass"
+file = "packing.csv"
+[bond]
+normal_stiffness_per_area = 3.2e7
+shear_stiffness_per_area = 5.21e7
+critical_normal_stress = 1e6
+critical_shear_stress = 1e6
+disk_radius = 7.8e-4
+"""
+
+
+def _spec(scene, *overrides):
+    from tdem.doe.study import RunSpec
+
+    return RunSpec("r-001", 1, "factorial", {}, {}, 1, str(scene), tuple(overrides))
+
+
+@pytest.fixture
+def particle_scene(tmp_path):
+    import shutil
+
+    shutil.copy(Path(__file__).parent / "data" / "packing.csv", tmp_path / "packing.csv")
+    path = tmp_path / "particles.toml"
+    path.write_text(PARTICLE_SCENE)
+    return path
+
+
+def test_run_key_is_of_the_values_not_their_spelling(particle_scene, tmp_path):
+    key = _spec(particle_scene).spec_hash()
+    assert len(key) == 64
+    # the same values spelled with units, in the scene or as overrides: one run
+    spelled = tmp_path / "spelled.toml"
+    spelled.write_text(PARTICLE_SCENE.replace("= 3.2e7", '= "32000000 N/m^3"').replace("= 7.8e-4", '= "0.78 mm"'))
+    assert _spec(spelled).spec_hash() == key
+    assert _spec(particle_scene, "bond.normal_stiffness_per_area=32000000 N/m^3",
+                 "bond.disk_radius=0.78 mm").spec_hash() == key
+    assert _spec(particle_scene, "bond.normal_stiffness_per_area=3.3e7").spec_hash() != key
+    # one key for the DOE sweep and the loop's simulation cache
+    from tdem.loop.simcache import scene_key
+    assert scene_key(spelled, []) == key
+
+
+def test_run_key_changes_with_a_named_csv_file_and_the_code(particle_scene, monkeypatch):
+    from tdem import runkey
+
+    key = _spec(particle_scene).spec_hash()
+    packing = particle_scene.parent / "packing.csv"
+    packing.write_text(packing.read_text().replace("0.002,0.0,0.002", "0.0025,0.0,0.002", 1))
+    moved = _spec(particle_scene).spec_hash()
+    assert moved != key
+    monkeypatch.setattr(runkey, "_CODE_HASH", "0" * 8)   # as if the engine had changed
+    assert _spec(particle_scene).spec_hash() != moved
+
+
+def test_resumed_sweep_refuses_results_of_another_engine(study_file, tmp_path, monkeypatch):
+    from tdem import runkey
+
+    out = tmp_path / "out"
+    run_study(study_file, out, runner=ok_runner, progress=False)
+    assert run_study(study_file, out, runner=ok_runner, progress=False).n_skipped == 11
+    monkeypatch.setattr(runkey, "_CODE_HASH", "f" * 8)
+    with pytest.raises(DataError, match="engine"):
+        run_study(study_file, out, runner=ok_runner, progress=False)

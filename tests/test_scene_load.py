@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 from tdem.errors import SceneError
-from tdem.scene import apply_overrides, load_scene, scene_hash
+from tdem.scene import apply_overrides, load_scene, scene_digest, scene_hash
 from tdem.scene.schema import ParticleBody, PithMode, StalkBody
 
 DATA = Path(__file__).parent / "data"
@@ -719,6 +719,35 @@ def test_scene_hash_covers_referenced_files(tmp_path):
         fh.write("2,3\n")
     after = scene_hash(load_scene(path))
     assert before != after
+
+
+def test_scene_hash_is_of_the_si_values_not_their_spelling(tmp_path):
+    # issue 16: 3.2e7 and "32000000 N/m^3" (or "0.78 mm" and 7.8e-4) are one scene, and a
+    # default written out is the default left out
+    spelled = [
+        STALK_SCENE,
+        edited(STALK_SCENE, ('"4.61e7 N/m^3"', "4.61e7"), ('"0.78 mm"', "7.8e-4"),
+               ('gravity = [0, 0, "-9.81 m/s^2"]', "gravity = [0, 0, -9.81]\ndt_fraction = 0.2")),
+        edited(STALK_SCENE, ('"4.61e7 N/m^3"', '"46100000 N/m^3"'), ('"0.78 mm"', '"780 um"'),
+               ('"1 MPa"', '"1e6 Pa"')),
+    ]
+    hashes = {scene_hash(load_scene(write(tmp_path, text, f"s{k}.toml"))) for k, text in enumerate(spelled)}
+    assert len(hashes) == 1
+    path = write(tmp_path, STALK_SCENE, "s.toml")
+    (first,) = hashes
+    assert scene_hash(load_scene(path, ["bond.normal_stiffness_per_area=46100000 N/m^3"])) == first
+    # a different value is a different scene, down to the last digit of a spelled value
+    assert scene_hash(load_scene(path, ["bond.normal_stiffness_per_area=4.62e7"])) != first
+    assert scene_hash(load_scene(path, ['bond.disk_radius="0.781 mm"'])) != first
+
+
+def test_scene_digest_covers_the_bytes_of_a_named_particle_file(tmp_path):
+    _copy_data(tmp_path, "packing.csv", "bonds.csv")
+    path = write(tmp_path, PARTICLE_FILE_SCENE, "scenes/x.toml")
+    before = scene_digest(load_scene(path))
+    packing = tmp_path / "data" / "packing.csv"
+    packing.write_text(packing.read_text() + "# a comment: same spheres, other bytes\n")
+    assert scene_digest(load_scene(path)) != before
 
 
 # ---------------------------------------------------------------- robustness

@@ -33,7 +33,6 @@ error measures the scatter caused by packing, not by nothing.
 """
 from __future__ import annotations
 
-import hashlib
 import math
 import re
 import tomllib
@@ -109,15 +108,21 @@ class RunSpec:
     overrides: Tuple[str, ...]
 
     def spec_hash(self) -> str:
-        """sha256 of the scene file's bytes and the overrides: identifies what a run computes."""
-        h = hashlib.sha256()
+        """What this run computes (:func:`tdem.runkey.run_key`: the canonical scene after the
+        overrides, the files it names, the code), so a resumed sweep never mixes in results of
+        another scene, data file or engine.
+
+        A scene file that does not load keys by its bytes instead
+        (:func:`tdem.runkey.file_run_key`): a custom runner's stand-in, or a scene
+        the real runner will refuse, recording the run as failed (failed runs are retried).
+        """
+        from tdem.errors import SceneError
+        from tdem.runkey import file_run_key, run_key
+
         try:
-            h.update(Path(self.scene_path).read_bytes())
-        except OSError:
-            h.update(self.scene_path.encode())
-        for o in self.overrides:
-            h.update(b"\0" + o.encode())
-        return h.hexdigest()
+            return run_key(self.scene_path, self.overrides)
+        except SceneError:
+            return file_run_key(self.scene_path, self.overrides)
 
 
 @dataclass(frozen=True)

@@ -197,8 +197,9 @@ def run_specs(study: Study, out_dir, workers: int = 1, scheduler=None, runner: O
         done = store.finished()
         for rid, row in done.items():
             if rid in hashes and row["spec_hash"] != hashes[rid]:
-                raise DataError(f"{out}: run {rid} was finished with a different scene or overrides than this "
-                                f"study asks for (scene file or factor levels changed); use a new --out folder")
+                raise DataError(f"{out}: run {rid} was finished with a different scene, overrides or engine than "
+                                f"this study asks for (scene or data files, factor levels or tdem's code "
+                                f"changed); use a new --out folder")
         pending = [s for s in specs if s.run_id not in done]
         res = SweepResult(str(out), str(store.path), str(out / "runs.csv"), len(specs), len(specs) - len(pending), 0, 0)
         store.export_csv()

@@ -6,10 +6,10 @@ specimens). :func:`simulate` runs those not yet on disk, in parallel worker
 processes started with the *spawn* method (each worker calls ``ti.init``
 once and reuses the runtime for the runs it gets), and returns their curves.
 
-Cache key: :func:`tdem.scene.scene_hash` of the scene *after* the overrides
-(the resolved document plus the files it names) and a hash of the engine,
-builder and scene sources (:func:`code_hash`), so an edited scene file or a
-changed engine never reuses a stale curve. Each entry is a folder ``CACHE/<hash>/`` with
+Cache key: :func:`tdem.runkey.run_key` of the scene *after* the overrides
+(the canonical SI scene plus the files it names) and of the engine, builder,
+scene and curve sources (:func:`tdem.runkey.code_hash`), so an edited scene
+or data file or a changed engine never reuses a stale curve. Each entry is a folder ``CACHE/<hash>/`` with
 the ordinary ``curve.csv`` and ``summary.json`` of ``tdem run``.
 """
 from __future__ import annotations
@@ -26,6 +26,7 @@ from typing import Callable, Dict, List, Optional, Sequence, Tuple
 import numpy as np
 
 from tdem.errors import DataError
+from tdem.runkey import run_key
 
 
 @dataclass(frozen=True)
@@ -40,34 +41,9 @@ class SimCurve:
     cached: bool           # True when it came from disk without running
 
 
-_CODE_HASH: Optional[str] = None
-
-
-def code_hash() -> str:
-    """Hash of the sources that turn a scene into a curve (engine, builder, runner).
-
-    Part of the cache key, so a changed engine never serves curves it did
-    not compute.
-    """
-    global _CODE_HASH
-    if _CODE_HASH is None:
-        import hashlib
-
-        root = Path(__file__).resolve().parents[1]
-        files = sorted([*(root / "engine").glob("*.py"), *(root / "build").glob("*.py"),
-                        root / "run.py", *(root / "scene").glob("*.py")])
-        h = hashlib.sha256()
-        for f in files:
-            h.update(f.name.encode())
-            h.update(f.read_bytes())
-        _CODE_HASH = h.hexdigest()[:8]
-    return _CODE_HASH
-
-
 def scene_key(scene_path, overrides: Sequence[str]) -> str:
-    from tdem.scene import load_scene, scene_hash
-
-    return f"{scene_hash(load_scene(scene_path, list(overrides)))}-{code_hash()}"
+    """The cache folder's name: the run key of the DOE sweep too (:func:`tdem.runkey.run_key`)."""
+    return run_key(scene_path, overrides)
 
 
 def _read_curve(folder: Path) -> Tuple[np.ndarray, np.ndarray]:
