@@ -46,10 +46,11 @@ PLANTED_SPECIMEN = {"none": [], "cortex_stiffness": ["bond.cortex_stiffness_fact
 
 
 def _config(cache_dir, **kw):
+    # no simulated check (verify_runs 0): the planted cases were sized on the surrogate's verdict
     return lp.LoopConfig(SCENE, [lp.parse_free("bond.normal_stiffness_per_area=4.0e7:5.2e7")],
                          candidates=CANDIDATES, levels=LEVELS, seeds=(1, 2, 3), level_seeds=2, holdout=1,
                          cache_dir=str(cache_dir), base_overrides=(STOP,), workers=2,
-                         **{"null_replicates": 60, **kw})
+                         **{"null_replicates": 60, "verify_runs": 0, **kw})
 
 
 def _measured_sets(planted):
@@ -157,12 +158,13 @@ def test_rupture_window_needs_the_fall_not_only_the_peak():
     # peak 1 N at 3.0 mm, then a slow decline that reaches the 15 % fall only at 4.5 mm
     slow = np.where(d <= 3.0, d / 3.0, 1.0 - 0.1 * (d - 3.0))
     curves = [(d, sharp), (d, slow)]
-    sc = [lp.scalars(*c) for c in curves]
+    drop = 0.15   # the mini scene's output.rupture_drop_fraction
+    sc = [lp.scalars(*c, drop) for c in curves]
     assert sc[0]["rupture_displacement_mm"] == pytest.approx(3.9) and sc[1]["rupture_found"]
-    lp._check_rupture_in_range(curves[:1], sc[:1], 4.2, 5.0, cfg, geo)
+    lp._check_rupture_in_range(curves[:1], sc[:1], 4.2, 5.0, cfg, geo, drop)
     with pytest.raises(DataError, match="falls by 15 % only at 4.5 mm.*at least 5.5 mm"):
-        lp._check_rupture_in_range(curves, sc, 4.2, 5.0, cfg, geo)
-    lp._check_rupture_in_range(curves, sc, 0.84 * 6.0, 6.0, cfg, geo)
+        lp._check_rupture_in_range(curves, sc, 4.2, 5.0, cfg, geo, drop)
+    lp._check_rupture_in_range(curves, sc, 0.84 * 6.0, 6.0, cfg, geo, drop)
 
 
 def test_recorded_curve_never_moves_back():

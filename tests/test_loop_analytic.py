@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import re
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -373,3 +374,64 @@ def test_loop_finds_the_rupture_of_the_scenes_drop_fraction(tmp_path):
     d, f = two_stage_curve()
     assert lp.scalars(d, f, res.rupture_drop_fraction)["rupture_force_N"] == pytest.approx(
         summary_rupture(scene, d, f)[0], rel=1e-12)
+
+
+# --------------------------------------------------------------------------- one set of defaults
+
+def test_cli_and_api_share_the_loop_defaults_and_a_loop_file_sets_workers(tmp_path, monkeypatch, capsys):
+    # issue 16: `workers` in a [loop] file was ignored (--workers's own default 2 won), and
+    # LoopConfig's defaults (verify runs 0, workers 1, cache ./tdem_loop_cache) were not the
+    # command line's (1, 2, DIR/sim_cache)
+    import dataclasses
+
+    from tdem.cli import main
+
+    class Captured(Exception):
+        pass
+
+    seen = []
+
+    def capture(cfg, specimens, log=print):
+        seen.append(cfg)
+        raise Captured
+
+    monkeypatch.setattr(lp, "run_loop", capture)
+    files = []
+    for s in (11, 12, 13):
+        d, f = analytic_curve([STOP, f"simulation.seed={s}"])
+        path = tmp_path / f"s{s}.csv"
+        path.write_text("Time (s),Distance (mm),Force (N)\n"
+                        + "".join(f"{di * 6:.3f},{di:.3f},{fi:.5f}\n" for di, fi in zip(d, f)))
+        files.append(str(path))
+    out = tmp_path / "out"
+    args = ["loop", "--scene", SCENE, "--measured", *files, "--out", str(out), "--set", STOP,
+            "--free", "bond.normal_stiffness_per_area=3.5e7:6.0e7"]
+
+    def cli_config(*extra):
+        with pytest.raises(Captured):
+            main(args + list(extra))
+        return seen[-1]
+
+    cli = cli_config()
+    api = lp.LoopConfig(SCENE, cli.free)
+    given = {"scene_path", "free", "base_overrides", "cache_dir", "trigger_N"}
+    for f in dataclasses.fields(lp.LoopConfig):
+        if f.name not in given:
+            assert getattr(cli, f.name) == getattr(api, f.name), f.name
+    assert (api.workers, api.verify_runs) == (2, 1)
+    # the cache: sim_cache in the output folder (the API, without one, in the working folder)
+    assert Path(cli.cache_dir) == out / lp.CACHE_FOLDER == lp.default_cache_dir(out)
+    assert api.cache_dir is None and lp.default_cache_dir() == Path(lp.CACHE_FOLDER)
+
+    conf = tmp_path / "loop.toml"
+    conf.write_text("[loop]\nworkers = 3\nverify_runs = 0\nholdout = 2\n")
+    cfg = cli_config("--config", str(conf))
+    assert (cfg.workers, cfg.verify_runs, cfg.holdout) == (3, 0, 2)
+    assert cli_config("--config", str(conf), "--workers", "1").workers == 1   # the command line wins
+    for bad, message in (('workers = "two"', "[loop] workers = 'two': expected an integer"),
+                         ("workers = 0", "workers = 0: give at least 1")):
+        conf.write_text(f"[loop]\n{bad}\n")
+        capsys.readouterr()
+        assert main(args + ["--config", str(conf)]) == 2
+        err = capsys.readouterr().err.strip()
+        assert message in err and "\n" not in err and str(conf) in err

@@ -17,10 +17,12 @@ bending tests (:mod:`tdem.loop.bending`).
 """
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import List
 
 from tdem.errors import DataError
+from tdem.loop.config import LoopConfig
 from tdem.measure.curve import RUPTURE_DROP_FRACTION
 
 
@@ -320,17 +322,44 @@ def _register_loop(subparsers) -> None:
                    help="measured specimen geometry: CSV/TSV with columns specimen, diameter (mm); "
                         "each curve is scaled to the model's diameter and diameter_scaling is not fitted")
     p.add_argument("--null-replicates", type=int, metavar="N",
-                   help="parametric-bootstrap replicates of the null gate and the intervals (default 200)")
-    p.add_argument("--workers", type=int, default=2, help="parallel simulations (default 2)")
+                   help=f"parametric-bootstrap replicates of the null gate and the intervals "
+                        f"(default {_default('null_replicates')})")
+    p.add_argument("--workers", type=int, metavar="N",
+                   help=f"parallel simulations (default {_default('workers')})")
     p.add_argument("--cache", metavar="DIR", help="simulation cache (default DIR/sim_cache)")
     p.add_argument("--verify-runs", type=int, metavar="N",
-                   help="simulate the fitted models with N seeds to check the surrogate (default 1)")
+                   help=f"simulate the fitted models with N seeds to check the surrogate "
+                        f"(default {_default('verify_runs')})")
     p.add_argument("--alpha", type=float, help="significance level before Bonferroni (default 0.05)")
     s = p.add_argument_group("summary statistics instead of curves (or a .toml/.json --measured file)")
     s.add_argument("--rupture-force", metavar="'MEAN +- SD N'")
     s.add_argument("--rupture-displacement", metavar="'MEAN +- SD mm'")
     s.add_argument("--n", type=int, metavar="N", help="number of specimens behind the statistics")
     p.set_defaults(func=run_loop_cli)
+
+
+def _default(name: str):
+    """LoopConfig's default for a setting: the only place the loop's defaults are set."""
+    f = {f.name: f for f in dataclasses.fields(LoopConfig)}[name]
+    return f.default_factory() if f.default is dataclasses.MISSING else f.default
+
+
+def _setting(cli_value, conf: dict, key: str, kind, where: str):
+    """The command line's value, else the [loop] file's, else LoopConfig's default."""
+    if cli_value is not None:
+        return cli_value
+    if key not in conf:
+        return _default(key)
+    value = conf[key]
+    if kind is bool:
+        ok, expected = isinstance(value, bool), "true or false"
+    elif kind is int:
+        ok, expected = isinstance(value, int) and not isinstance(value, bool), "an integer"
+    else:
+        ok, expected = isinstance(value, (int, float)) and not isinstance(value, bool), "a number"
+    if not ok:
+        raise DataError(f"{where}: [loop] {key} = {value!r}: expected {expected}")
+    return kind(value)
 
 
 _LOOP_KEYS = {"free", "effects", "levels", "seeds", "level_seeds", "cross_validate", "holdout", "set", "workers", "verify_runs", "alpha",
@@ -416,7 +445,7 @@ def run_loop_cli(args) -> int:
             raise DataError(f"--levels {t!r}: expected KEY=V1,V2 with numbers") from None
         if not sep:
             raise DataError(f"--levels {t!r}: expected KEY=V1,V2")
-    seeds = conf.get("seeds", [1, 2, 3])
+    seeds = list(conf.get("seeds", _default("seeds")))
     if args.seeds:
         try:
             seeds = [int(x) for x in args.seeds.split(",")]
@@ -425,7 +454,8 @@ def run_loop_cli(args) -> int:
     if len(seeds) < 2:
         raise DataError("--seeds: give at least two packing seeds (their spread is the model's scatter)")
     level_seeds = (args.level_seeds if args.level_seeds is not None
-                   else int(conf.get("level_seeds", min(2, len(seeds)))))
+                   else _setting(None, conf, "level_seeds", int, where) if "level_seeds" in conf
+                   else min(_default("level_seeds"), len(seeds)))
     if not 1 <= level_seeds <= len(seeds):
         raise DataError(f"--level-seeds {level_seeds}: must lie between 1 and the number of --seeds "
                         f"({len(seeds)})")
@@ -444,19 +474,24 @@ def run_loop_cli(args) -> int:
             raise DataError("give either measured curve files or --rupture-force ..., not both")
         summary = m.summary_from_options(args.rupture_force, args.rupture_displacement, None, None, args.n)
     out = Path(args.out)
+    # each setting: the command line, else the [loop] file, else LoopConfig's default (the one
+    # set of defaults, shared with the Python API)
     cfg = lp.LoopConfig(
         scene_path=args.scene, free=free, candidates=effects, levels=levels, seeds=tuple(seeds),
         level_seeds=level_seeds,
-        cross_validate=not args.no_cross_validate and bool(conf.get("cross_validate", True)),
-        holdout=args.holdout if args.holdout is not None else int(conf.get("holdout", 1)),
-        alpha=args.alpha if args.alpha is not None else float(conf.get("alpha", 0.05)),
-        workers=args.workers if args.workers else int(conf.get("workers", 2)),
-        cache_dir=args.cache or str(out / "sim_cache"),
+        cross_validate=not args.no_cross_validate and _setting(None, conf, "cross_validate", bool, where),
+        holdout=_setting(args.holdout, conf, "holdout", int, where),
+        alpha=_setting(args.alpha, conf, "alpha", float, where),
+        workers=_setting(args.workers, conf, "workers", int, where),
+        cache_dir=str(args.cache or lp.default_cache_dir(out)),
         base_overrides=tuple(list(conf.get("set", [])) + list(args.set_)),
-        verify_runs=args.verify_runs if args.verify_runs is not None else int(conf.get("verify_runs", 1)),
-        n_bins=int(conf.get("n_bins", 12)), n_grid=int(conf.get("n_grid", 60)),
-        null_replicates=(args.null_replicates if args.null_replicates is not None
-                         else int(conf.get("null_replicates", 200))))
+        verify_runs=_setting(args.verify_runs, conf, "verify_runs", int, where),
+        n_bins=_setting(None, conf, "n_bins", int, where), n_grid=_setting(None, conf, "n_grid", int, where),
+        null_replicates=_setting(args.null_replicates, conf, "null_replicates", int, where))
+    if cfg.workers < 1:
+        raise DataError(f"{where}: workers = {cfg.workers}: give at least 1 (parallel simulations)")
+    if cfg.verify_runs < 0:
+        raise DataError(f"{where}: verify_runs = {cfg.verify_runs}: give 0 (no simulated check) or more")
     if cfg.null_replicates < 20:
         raise DataError(f"--null-replicates {cfg.null_replicates}: give at least 20 (the gate is the "
                         f"95 % point of their distribution)")

@@ -49,6 +49,7 @@ from scipy import optimize, stats
 
 from tdem.errors import DataError
 from tdem.loop import catalogue as cat
+from tdem.loop.config import CACHE_FOLDER, LoopConfig, default_cache_dir  # noqa: F401  (re-exported)
 from tdem.loop.effects import apply_chain, estimate_noise_sd
 from tdem.loop.simcache import SimCache
 from tdem.loop.surrogate import CurveSurrogate, build_surrogate, curve_on_grid, design_overrides
@@ -62,27 +63,6 @@ CENTRE_MOVED = "base parameter (surrogate centre differs from the scene's value)
 AIC_TIE = 2.0   # AIC units within which candidates count as equally supported
 
 
-@dataclass
-class LoopConfig:
-    scene_path: str
-    free: List[cat.FreeParam]                       # base parameters (scene keys)
-    candidates: Optional[List[str]] = None          # None: every fitted candidate
-    levels: Dict[str, Tuple[float, ...]] = field(default_factory=dict)   # design levels per scene key
-    seeds: Tuple[int, ...] = (1, 2, 3)
-    level_seeds: int = 2                            # seeds (the first N) run at each design level
-    holdout: int = 1                                # last N specimens are held out
-    n_grid: int = 60
-    n_bins: int = 12
-    alpha: float = 0.05
-    workers: int = 1
-    cache_dir: Optional[str] = None
-    base_overrides: Tuple[str, ...] = ()
-    verify_runs: int = 0                            # simulations of the fitted models (seeds[:N])
-    cross_validate: bool = True                     # leave-one-out gate (needs >= 3 specimens)
-    trigger_N: Optional[float] = None               # first-contact force for data and model (None: 2 % of the mean peak)
-    null_replicates: int = 200                      # parametric-bootstrap replicates of the null gate
-    null_seed: int = 0                              # their random numbers (the loop is reproducible)
-    verify_gate: bool = True                        # the simulated check must confirm the effect
 
 
 def parse_free(text: str) -> cat.FreeParam:
@@ -757,7 +737,7 @@ def simulate_design(cfg: LoopConfig, geo, grid, rupture_displacement_mm: float, 
     """Pick the candidates, run (or load) the surrogate's design simulations and build the surrogate."""
     cands = select_candidates(cfg, geo, rupture_displacement_mm, rupture_force_N)
     base, rows, sets = design(cfg, cands)
-    cache = SimCache(cfg.cache_dir or "tdem_loop_cache", workers=cfg.workers, log=log)
+    cache = SimCache(cfg.cache_dir or default_cache_dir(), workers=cfg.workers, log=log)
     log(f"surrogate: {len(sets)} design runs ({len(cfg.seeds)} seeds at the centre)")
     t_sim = time.perf_counter()
     sims = cache.simulate(cfg.scene_path, sets)

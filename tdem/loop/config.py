@@ -1,0 +1,50 @@
+"""The loop's settings and their defaults, declared once (``tdem loop``, its ``[loop]`` file
+and the Python API all fall back to :class:`LoopConfig`'s defaults).
+
+Plain data, no numerics: the command line reads the defaults for its help text
+without importing the loop.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Dict, List, Optional, Tuple
+
+if TYPE_CHECKING:
+    from tdem.loop import catalogue as cat
+
+CACHE_FOLDER = "sim_cache"   # the simulation cache's folder name (see default_cache_dir)
+
+
+def default_cache_dir(out_dir=None) -> Path:
+    """Where the simulations are cached when no cache folder is given: ``sim_cache`` in the
+    output folder (``tdem loop --out DIR``: ``DIR/sim_cache``), or in the working folder for
+    the Python API, which has no output folder until :func:`tdem.loop.report.write_outputs`."""
+    return Path(out_dir if out_dir is not None else ".") / CACHE_FOLDER
+
+
+@dataclass
+class LoopConfig:
+    """The loop's settings. These defaults are the only ones: ``tdem loop`` and its
+    ``[loop]`` file fall back to them too (tdem.loop.cli), so the Python API and the
+    command line run the same loop."""
+
+    scene_path: str
+    free: List[cat.FreeParam]                       # base parameters (scene keys)
+    candidates: Optional[List[str]] = None          # None: every fitted candidate
+    levels: Dict[str, Tuple[float, ...]] = field(default_factory=dict)   # design levels per scene key
+    seeds: Tuple[int, ...] = (1, 2, 3)
+    level_seeds: int = 2                            # seeds (the first N) run at each design level
+    holdout: int = 1                                # last N specimens are held out
+    n_grid: int = 60
+    n_bins: int = 12
+    alpha: float = 0.05
+    workers: int = 2                                # parallel simulations (spawn processes)
+    cache_dir: Optional[str] = None                 # None: default_cache_dir()
+    base_overrides: Tuple[str, ...] = ()
+    verify_runs: int = 1                            # simulations of the fitted models (seeds[:N])
+    cross_validate: bool = True                     # leave-one-out gate (needs >= 3 specimens)
+    trigger_N: Optional[float] = None               # first-contact force for data and model (None: 2 % of the mean peak)
+    null_replicates: int = 200                      # parametric-bootstrap replicates of the null gate
+    null_seed: int = 0                              # their random numbers (the loop is reproducible)
+    verify_gate: bool = True                        # the simulated check must confirm the effect
