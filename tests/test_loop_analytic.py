@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import re
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -309,3 +310,128 @@ def test_measured_diameters_are_used_not_fitted(tmp_path):
     with pytest.raises(lp.DataError, match="no measured geometry for specimen.*s16"):
         m.apply_geometry(specs + [syn.Specimen("s16", "", np.arange(3.0), np.arange(3.0))],
                          {"s11": {"diameter_mm": 15.0}})
+
+
+# --------------------------------------------------------------------------- the scene's rupture rule
+
+def two_stage_curve(force_scale=1.0, travel_scale=1.0):
+    """A first peak at 1.2 N that falls by 20 %, a higher one at 1.56 N that falls by 40 %.
+
+    With a rupture drop fraction of 0.15 the rupture is the first peak, with
+    0.25 the second (mm, N; 151 rows, fewer than the 200 bins, so the loop
+    sees the samples themselves)."""
+    u = np.arange(0.0, 6.0 + 1e-9, 0.04)
+    s = np.clip(u - 0.02, 0.0, None) / travel_scale
+    f = np.select([s <= 2.0, s <= 2.08, s <= 3.7467, s <= 3.8667],
+                  [0.6 * s, 1.2 - 3.0 * (s - 2.0), 0.96 + 0.36 * (s - 2.08), 1.56 - 5.2 * (s - 3.7467)],
+                  0.936 + 0.06 * (s - 3.8667))
+    return u, force_scale * f
+
+
+def summary_rupture(scene, d, f):
+    """The rupture that tdem run writes to summary.json for this platen curve and scene."""
+    from types import SimpleNamespace
+
+    from tdem.run import Recorder
+
+    rows = [(0.0, di, fi, 0, 0.0) for di, fi in zip(d, f)]
+    stub = SimpleNamespace(sim=SimpleNamespace(scene=scene, n_bonds=0), curve_rows=rows,
+                           ke_max=0.0, work_J=1.0)
+    s = Recorder._curve_summary(stub)
+    return s["rupture_force_N"], s["rupture_displacement_mm"]
+
+
+def test_loop_finds_the_rupture_of_the_scenes_drop_fraction(tmp_path):
+    # issue 16: a scene with output.rupture_drop_fraction = 0.25 reported one rupture in
+    # summary.json while the loop fitted another (its own 0.15)
+    from dataclasses import replace
+
+    from tdem.scene import load_scene
+
+    text = open(SCENE).read()
+    assert "rupture_drop_fraction = 0.15" in text
+    path = tmp_path / "mini_drop25.toml"
+    path.write_text(text.replace("rupture_drop_fraction = 0.15", "rupture_drop_fraction = 0.25"))
+    scene = load_scene(path, [STOP])
+    default_scene = load_scene(SCENE, [STOP])
+    specs = []
+    for i in range(6):
+        d, f = two_stage_curve(1.0 + 0.02 * i, 1.0 + 0.01 * i)
+        specs.append(syn.Specimen(f"two-stage-{i}", None, d, f))
+    res = lp.run_loop(replace(config(), scene_path=str(path)), specs, log=lambda *a: None)
+    rep = res.report
+    assert rep["rupture_drop_fraction"] == 0.25
+    for sp in specs:
+        f_sum, d_sum = summary_rupture(scene, sp.displacement_mm, sp.force_N)
+        f_old, d_old = summary_rupture(default_scene, sp.displacement_mm, sp.force_N)
+        assert f_sum > 1.2 * f_old and d_sum > d_old + 1.0    # the rule decides which peak it is
+        got = rep["measured_scalars"][sp.name]
+        assert got["rupture_found"]
+        assert got["rupture_force_N"] == pytest.approx(f_sum, rel=1e-9)
+        # the loop counts displacement from first contact, summary.json from the platen's start
+        assert got["rupture_displacement_mm"] + rep["contact_zero_mm"][sp.name] == pytest.approx(d_sum, abs=1e-9)
+    # the model's curves are judged by the same rule (the loop's own scalars of a model curve)
+    d, f = two_stage_curve()
+    assert lp.scalars(d, f, res.rupture_drop_fraction)["rupture_force_N"] == pytest.approx(
+        summary_rupture(scene, d, f)[0], rel=1e-12)
+
+
+# --------------------------------------------------------------------------- one set of defaults
+
+def test_cli_and_api_share_the_loop_defaults_and_a_loop_file_sets_workers(tmp_path, monkeypatch, capsys):
+    # issue 16: `workers` in a [loop] file was ignored (--workers's own default 2 won), and
+    # LoopConfig's defaults (verify runs 0, workers 1, cache ./tdem_loop_cache) were not the
+    # command line's (1, 2, DIR/sim_cache)
+    import dataclasses
+
+    from tdem.cli import main
+
+    class Captured(Exception):
+        pass
+
+    seen = []
+
+    def capture(cfg, specimens, log=print):
+        seen.append(cfg)
+        raise Captured
+
+    monkeypatch.setattr(lp, "run_loop", capture)
+    files = []
+    for s in (11, 12, 13):
+        d, f = analytic_curve([STOP, f"simulation.seed={s}"])
+        path = tmp_path / f"s{s}.csv"
+        path.write_text("Time (s),Distance (mm),Force (N)\n"
+                        + "".join(f"{di * 6:.3f},{di:.3f},{fi:.5f}\n" for di, fi in zip(d, f)))
+        files.append(str(path))
+    out = tmp_path / "out"
+    args = ["loop", "--scene", SCENE, "--measured", *files, "--out", str(out), "--set", STOP,
+            "--free", "bond.normal_stiffness_per_area=3.5e7:6.0e7"]
+
+    def cli_config(*extra):
+        with pytest.raises(Captured):
+            main(args + list(extra))
+        return seen[-1]
+
+    cli = cli_config()
+    api = lp.LoopConfig(SCENE, cli.free)
+    given = {"scene_path", "free", "base_overrides", "cache_dir", "trigger_N"}
+    for f in dataclasses.fields(lp.LoopConfig):
+        if f.name not in given:
+            assert getattr(cli, f.name) == getattr(api, f.name), f.name
+    assert (api.workers, api.verify_runs) == (2, 1)
+    # the cache: sim_cache in the output folder (the API, without one, in the working folder)
+    assert Path(cli.cache_dir) == out / lp.CACHE_FOLDER == lp.default_cache_dir(out)
+    assert api.cache_dir is None and lp.default_cache_dir() == Path(lp.CACHE_FOLDER)
+
+    conf = tmp_path / "loop.toml"
+    conf.write_text("[loop]\nworkers = 3\nverify_runs = 0\nholdout = 2\n")
+    cfg = cli_config("--config", str(conf))
+    assert (cfg.workers, cfg.verify_runs, cfg.holdout) == (3, 0, 2)
+    assert cli_config("--config", str(conf), "--workers", "1").workers == 1   # the command line wins
+    for bad, message in (('workers = "two"', "[loop] workers = 'two': expected an integer"),
+                         ("workers = 0", "workers = 0: give at least 1")):
+        conf.write_text(f"[loop]\n{bad}\n")
+        capsys.readouterr()
+        assert main(args + ["--config", str(conf)]) == 2
+        err = capsys.readouterr().err.strip()
+        assert message in err and "\n" not in err and str(conf) in err
