@@ -2,6 +2,7 @@
 import dataclasses
 import json
 import shutil
+import tomllib
 from pathlib import Path
 
 import pytest
@@ -820,3 +821,42 @@ def test_scene_hash_does_not_depend_on_where_the_scene_lives(tmp_path):
         write(tmp_path / folder, PARTICLE_FILE_SCENE, "scenes/x.toml")
     first = scene_hash(load_scene(tmp_path / "one" / "scenes" / "x.toml"))
     assert first == scene_hash(load_scene(tmp_path / "two" / "deeper" / "scenes" / "x.toml"))
+
+
+# --------------------------------------------------------------------------- [calibration]
+
+def _with_calibration(tmp_path, table: str):
+    from tdem.scene import load_scene
+
+    src = (Path(__file__).resolve().parents[1] / "scenes" / "orss_mini.toml").read_text()
+    path = tmp_path / "scene.toml"
+    path.write_text(src + "\n[calibration]\n" + table + "\n")
+    return path, load_scene
+
+
+def test_calibration_table_lists_the_keys_to_fit(tmp_path):
+    from tdem.loop.loop import default_free
+
+    path, load_scene = _with_calibration(
+        tmp_path, 'free = ["bond.normal_stiffness_per_area", "interactions.0.static_friction"]')
+    scene = load_scene(path)
+    assert scene.calibration_free == ("bond.normal_stiffness_per_area", "interactions.0.static_friction")
+    free = default_free(path)
+    assert [p.name for p in free] == list(scene.calibration_free)
+    # each about the scene's own value
+    doc = tomllib.loads(path.read_text())
+    mu = doc["interactions"][0]["static_friction"]
+    assert free[1].lower < mu < free[1].upper
+
+
+@pytest.mark.parametrize("table, message", [
+    ('free = ["bond.no_such_key"]', "calibration.free.0.*does not set it"),
+    ('free = ["bond.break_on_separation"]', "is not a number"),
+    ('free = "bond.disk_radius"', "expected a list of scene keys"),
+    ('free = ["bond.disk_radius", "bond.disk_radius"]', "twice"),
+    ('fre = ["bond.disk_radius"]', "did you mean 'calibration.free'"),
+])
+def test_calibration_table_refuses_keys_it_cannot_fit(tmp_path, table, message):
+    path, load_scene = _with_calibration(tmp_path, table)
+    with pytest.raises(SceneError, match=message):
+        load_scene(path)

@@ -430,7 +430,9 @@ def run_loop_cli(args) -> int:
             raise DataError(f"{where}: free must be a list of scene keys or a table {{key = [lo, hi]}}")
     if not free:
         free = lp.default_free(args.scene, None, list(conf.get("set", [])) + list(args.set_))
-        print("no --free given: fitting the default base parameters "
+        listed = bool(lp.scene_calibration_free(args.scene))
+        print(("no --free given: fitting the scene's [calibration] free keys " if listed else
+               "no --free given: fitting the default base parameters ")
               + ", ".join(f"{p.name} = {p.lower:.4g}:{p.upper:.4g}" for p in free)
               + " (scene units; --free KEY=LO:HI or a [calibration] table chooses others)")
     effects = args.effects.split(",") if args.effects else conf.get("effects")

@@ -128,13 +128,24 @@ DEFAULT_FREE = ("bond.normal_stiffness_per_area", "bond.shear_stiffness_per_area
 
 
 def default_free_keys(scene_doc: dict) -> tuple:
-    """DEFAULT_FREE, with the bonding range as the scene gives it: a scene that sets
+    """The keys of the scene's ``[calibration] free`` if it has one (the loader checked them);
+    else DEFAULT_FREE, with the bonding range as the scene gives it: a scene that sets
     bond.target_bonds_per_particle (the range then follows from the count) frees that."""
+    listed = scene_doc.get("calibration", {}).get("free")
+    if listed:
+        return tuple(listed)
     bond = scene_doc.get("bond", {})
     if "target_bonds_per_particle" in bond and "contact_radius_factor" not in bond:
         return tuple("bond.target_bonds_per_particle" if k == "bond.contact_radius_factor" else k
                      for k in DEFAULT_FREE)
     return DEFAULT_FREE
+
+
+def scene_calibration_free(scene_path) -> tuple:
+    """The scene's ``[calibration] free`` keys, () when it has none."""
+    import tomllib
+
+    return tuple(tomllib.loads(Path(scene_path).read_text()).get("calibration", {}).get("free", ()))
 
 
 def default_free(scene_path, keys: Optional[Sequence[str]] = None, base_overrides=()) -> List[cat.FreeParam]:

@@ -262,6 +262,11 @@ OUTPUT = Table({
     "vtk": I("vtk", NON_NEGATIVE),
 }, "[output]")
 
+# what `tdem loop` (and a calibration) fits when the command line names nothing: scene keys
+CALIBRATION = Table({
+    "free": Key("free", "raw"),
+}, "[calibration]")
+
 SCENE = Table({
     "simulation": SIMULATION,
     "materials": MapOf(MATERIAL),
@@ -270,6 +275,7 @@ SCENE = Table({
     "bond": BOND,
     "walls": ArrayOf(WALL),
     "output": OUTPUT,
+    "calibration": CALIBRATION,
 })
 
 PARTICLE_COLUMNS = {
@@ -1139,6 +1145,7 @@ def scene_from_document(document: dict, source_path: Optional[str] = None,
             _check_particles_clear_of_walls(path, *arrays, walls, ctx)
 
     output = OutputConfig(**_fields(_read_table(top.get("output", {}), OUTPUT, "output", ctx), OUTPUT))
+    calibration_free = _calibration_free(top.get("calibration", {}), document, ctx)
 
     if simulation.duration_s is None and not any(w.role == "loading" for w in walls):
         raise SceneError(f"missing required key 'simulation.duration' in {file}; without a wall with "
@@ -1152,9 +1159,48 @@ def scene_from_document(document: dict, source_path: Optional[str] = None,
         walls=walls,
         bond=bond,
         output=output,
+        calibration_free=calibration_free,
         source_path=source_path if source_path is None else str(source_path),
         document=document,
     )
+
+
+def _document_value(document: dict, dotted: str):
+    node = document
+    for seg in dotted.split("."):
+        if isinstance(node, list) and seg.isdigit() and int(seg) < len(node):
+            node = node[int(seg)]
+        elif isinstance(node, dict) and seg in node:
+            node = node[seg]
+        else:
+            return None
+    return node
+
+
+def _calibration_free(raw, document: dict, ctx: _Context) -> Tuple[str, ...]:
+    """``[calibration] free``: the scene keys to fit by default, each one the scene sets to a number."""
+    table = _read_table(raw, CALIBRATION, "calibration", ctx)
+    if "free" not in table:
+        return ()
+    keys = table["free"]
+    if not (isinstance(keys, list) and keys and all(isinstance(k, str) and k for k in keys)):
+        raise ctx.fail("calibration.free", f"expected a list of scene keys, got {_short(keys)}; "
+                       "e.g. free = [\"bond.normal_stiffness_per_area\", \"bond.disk_radius\"]")
+    for k, key in enumerate(keys):
+        value = _document_value(document, key)
+        number = value
+        if isinstance(value, str):
+            try:
+                number = float(value.split()[0])
+            except (ValueError, IndexError):
+                number = None
+        if isinstance(number, bool) or not isinstance(number, (int, float)):
+            why = "the scene does not set it" if value is None else f"its value {_short(value)} is not a number"
+            raise ctx.fail(f"calibration.free.{k}", f"{key!r} cannot be fitted: {why}; list keys the "
+                           "scene sets to a number or a quantity, e.g. \"bond.normal_stiffness_per_area\"")
+    if len(set(keys)) != len(keys):
+        raise ctx.fail("calibration.free", "names a key twice; list each key once")
+    return tuple(keys)
 
 
 def load_scene(path, overrides: Union[Sequence[str], Mapping[str, object], None] = None) -> Scene:

@@ -213,6 +213,8 @@ class Scene:
     walls: Tuple[Wall, ...] = ()
     bond: Optional[BondConfig] = None
     output: OutputConfig = field(default_factory=OutputConfig)
+    # [calibration] free: scene keys a calibration or `tdem loop` fits when none are named
+    calibration_free: Tuple[str, ...] = ()
     source_path: Optional[str] = None    # the TOML file, for messages and relative paths
     # the resolved document after overrides, kept for hashing and provenance
     document: Optional[dict] = None
