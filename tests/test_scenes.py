@@ -64,7 +64,17 @@ def test_paper_stalk_has_the_papers_counts_and_steps_on_cpu():
     assert (info["n_cortex"], info["n_pith_small"], info["n_pith_large"]) == (264, 30_272, 3_518)
     r, pith = sim.assembly.radius, sim.assembly.region == 2
     rate = np.sum(4.0 / 3.0 * np.pi * r[pith] ** 3) / (np.pi * 7.5e-3**2 * 19.8e-3)
-    assert rate == pytest.approx(0.433, abs=0.01)
+    # grown to 43.3 %, past jamming, then released to rest and scaled back to 15 mm: the
+    # radii shrink by the release scale, and the spheres are the paper's 0.4 / 0.6 mm again
+    assert info["grown_filling_rate"] == pytest.approx(0.433, abs=1e-3)
+    assert rate == pytest.approx(0.433 * info["release_scale"] ** 3, abs=2e-3)
+    from tdem.build.stalk import MODE_LARGE, MODE_SMALL, build_stalk
+
+    packing = build_stalk(scene.bodies[0], scene.simulation.seed)   # the shipped one: its size modes
+    np.testing.assert_array_equal(packing.radius, r)
+    assert 2 * np.mean(r[packing.mode == MODE_SMALL]) == pytest.approx(0.4e-3, rel=0.01)
+    assert 2 * np.mean(r[packing.mode == MODE_LARGE]) == pytest.approx(0.6e-3, rel=0.01)
+    assert info["max_initial_overlap_ratio"] < 1e-4        # at rest: nothing presses when the bonds form
     b = sim.bonds()
     counts = bond_statistics(np.stack([b.i, b.j], axis=1), sim.n_particles, sim.assembly.region)
     assert counts["bonds_per_particle"] == pytest.approx(4.60, abs=0.05)
