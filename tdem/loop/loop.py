@@ -80,15 +80,9 @@ def parse_free(text: str) -> cat.FreeParam:
 
 
 def _scene_value(scene_doc: dict, key: str):
-    node = scene_doc
-    for seg in key.split("."):
-        if isinstance(node, list):
-            node = node[int(seg)]
-        elif isinstance(node, dict) and seg in node:
-            node = node[seg]
-        else:
-            return None
-    return node
+    from tdem.scene.load import document_value
+
+    return document_value(scene_doc, key)
 
 
 def resolve_free(scene_path, free: Sequence[cat.FreeParam], base_overrides=()) -> List[cat.FreeParam]:

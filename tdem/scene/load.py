@@ -1165,7 +1165,8 @@ def scene_from_document(document: dict, source_path: Optional[str] = None,
     )
 
 
-def _document_value(document: dict, dotted: str):
+def document_value(document: dict, dotted: str):
+    """The raw value at a dotted scene key (``bond.disk_radius``, ``walls.1.velocity``), None if absent."""
     node = document
     for seg in dotted.split("."):
         if isinstance(node, list) and seg.isdigit() and int(seg) < len(node):
@@ -1187,7 +1188,7 @@ def _calibration_free(raw, document: dict, ctx: _Context) -> Tuple[str, ...]:
         raise ctx.fail("calibration.free", f"expected a list of scene keys, got {_short(keys)}; "
                        "e.g. free = [\"bond.normal_stiffness_per_area\", \"bond.disk_radius\"]")
     for k, key in enumerate(keys):
-        value = _document_value(document, key)
+        value = document_value(document, key)
         number = value
         if isinstance(value, str):
             try:
