@@ -57,6 +57,48 @@ def compile_failure(scene, arch: str, exc: BaseException) -> str:
             f"{cfg.precision} ({reason}); {fix}")
 
 
+# Fields of engines that are gone, kept for the next engine of the same sizes. Taichi compiles
+# every kernel per State object (its sizes are compile-time constants) and never frees fields,
+# so a process that runs many same-sized simulations one after another (the test suite, a
+# sweep worker) would otherwise pay the compilation (seconds) and the memory each time. A State
+# is handed out again only once the engine that held it has been garbage-collected, and then
+# zeroed, field by field, to what a new State holds. TDEM_REUSE_FIELDS=0 turns this off.
+REUSE_ENV = "TDEM_REUSE_FIELDS"
+_POOL_SIZE = 8
+_pool: list = []     # [key, State, weak reference to the Engine using it], most recently used last
+
+
+def _acquire_state(owner, *args, **kwargs):
+    import gc
+    import weakref
+
+    from tdem.engine.state import State, zero_state
+
+    key = (args, tuple(sorted(kwargs.items())))
+    if os.environ.get(REUSE_ENV, "1") == "0":
+        return State(*args, **kwargs)
+    for attempt in range(2):
+        for k, entry in enumerate(_pool):
+            if entry[0] == key and entry[2]() is None:
+                state = entry[1]
+                zero_state(state)
+                del _pool[k]
+                _pool.append([key, state, weakref.ref(owner)])
+                return state
+        # an engine in a reference cycle lives until the collector runs
+        if attempt == 0 and any(entry[0] == key for entry in _pool):
+            gc.collect()
+        else:
+            break
+    state = State(*args, **kwargs)
+    _pool.append([key, state, weakref.ref(owner)])
+    # forget the least recently used free States beyond the pool size (Taichi keeps their memory)
+    free = [e for e in _pool if e[2]() is None]
+    for e in free[: max(0, len(_pool) - _POOL_SIZE)]:
+        _pool.remove(e)
+    return state
+
+
 class Engine:
     def __init__(self, setups: Sequence[ReplicaSetup]):
         from tdem.engine.state import State
@@ -84,9 +126,9 @@ class Engine:
         self.b_lo = np.zeros(self.R, np.int64)    # set when bonds are uploaded
         self.b_hi = np.zeros(self.R, np.int64)
         self.n_walls = self.setups[0].n_walls
-        self.s = s = State(self.R, int(n.sum()), self.n_walls, len(first.materials), int(q.sum()),
-                           sum(st.bond_capacity for st in self.setups),
-                           max(st.hash_size for st in self.setups), compensated_drift=cfg.precision == "f32")
+        self.s = s = _acquire_state(self, self.R, int(n.sum()), self.n_walls, len(first.materials), int(q.sum()),
+                                    sum(st.bond_capacity for st in self.setups),
+                                    max(st.hash_size for st in self.setups), compensated_drift=cfg.precision == "f32")
         self.version = 0
         self._cache = {}
         self._upload(n, q)

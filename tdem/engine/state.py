@@ -144,3 +144,26 @@ class State:
         self.skin = ti.field(float, R)
         self.local_damping = ti.field(float, R)
         self.break_on_separation = ti.field(ti.i32, R)
+
+
+def _fields(s):
+    return [v for v in vars(s).values() if isinstance(v, ti.Field)]
+
+
+@ti.kernel
+def _zero_fields(s: ti.template()):
+    for f in ti.static(s._all_fields):
+        for I in ti.grouped(f):
+            f[I] = ti.zero(f[I])
+
+
+def zero_state(s: State):
+    """Every field back to zero, as a newly allocated State (which the engine then fills)."""
+    import warnings
+
+    if not hasattr(s, "_all_fields"):
+        s._all_fields = _fields(s)
+    with warnings.catch_warnings():
+        # one unrolled loop per field: compiled once per State, a few seconds
+        warnings.simplefilter("ignore", SyntaxWarning)
+        _zero_fields(s)
