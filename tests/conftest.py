@@ -67,3 +67,19 @@ def taichi_cpu():
     from tdem.engine.runtime import ensure_runtime
 
     return ensure_runtime("cpu", "f64")
+
+
+# The suite runs on two processes (pytest -n 2 --dist loadfile --no-loadscope-reorder, README):
+# each file stays on one worker, so a module fixture that runs simulations runs once, and files
+# are handed out in this order, the longest first, so that no long file starts last while the
+# other worker idles. CPU seconds per file: docs/testing.md. Files not listed follow in the
+# usual order.
+LONGEST_FIRST = ["test_loop.py", "test_vulkan.py", "test_calibrate_mini.py", "test_ensemble.py",
+                 "test_parallel_bond.py", "test_orss_compression.py", "test_viewer.py", "test_hertz_mindlin.py",
+                 "test_loop_analytic.py", "test_benchmarks_smoke.py", "test_scenes.py", "test_reliability.py",
+                 "test_backends.py", "test_precision.py"]
+
+
+def pytest_collection_modifyitems(session, config, items):
+    rank = {name: k for k, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))   # stable: order within a file kept

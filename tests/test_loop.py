@@ -57,6 +57,15 @@ def _measured_sets(planted):
     return [[STOP, f"simulation.seed={s}"] + PLANTED_SPECIMEN[planted] for s in MEASURED_SEEDS]
 
 
+def _run_batch(scene_path, out_dirs, override_sets):
+    # in a spawned worker: one ti.init and one compilation for the whole batch
+    from tdem.run import run_ensemble
+    from tdem.scene import load_scene
+
+    res = run_ensemble([load_scene(scene_path, list(o)) for o in override_sets], out_dirs)
+    return [isinstance(r, dict) and r.get("complete") for r in res]
+
+
 @pytest.fixture(scope="session")
 def sims(tmp_path_factory):
     # TDEM_LOOP_TEST_CACHE=DIR keeps the simulations between sessions (development only)
@@ -65,7 +74,34 @@ def sims(tmp_path_factory):
     sets = lp.design_runs(_config(cache_dir))
     for planted in PLANTED_SPECIMEN:
         sets += _measured_sets(planted)
+    # The runs go into the loop's cache as two batched ensembles (tdem doe run --batch), one per
+    # worker process, instead of 33 separate runs: each separate run compiles the kernels again
+    # (about half its CPU time on this small segment). On the CPU in f64 a batch member writes
+    # bitwise the curve and summary numbers of a separate run (tests/test_ensemble.py), so the
+    # loop reads the same curves. The last two runs are left to the cache's own worker pool,
+    # and one of them is also run in a batch: its curve must be the pool's, digit for digit.
+    import concurrent.futures as cf
+    import multiprocessing
+
+    from tdem.loop.simcache import scene_key
+
+    todo = [o for o in dict.fromkeys(map(tuple, sets)) if not cache._complete(scene_key(SCENE, list(o)))]
+    batched, pooled = todo[:-2], todo[-2:]
+    check = tmp_path_factory.mktemp("loop_batch_check")
+    halves = [batched[0::2], batched[1::2]]
+    dirs = [[str(cache._entry(scene_key(SCENE, list(o)))) for o in h] for h in halves]
+    if pooled:
+        halves[0] = halves[0] + [pooled[-1]]
+        dirs[0] = dirs[0] + [str(check)]
+    with cf.ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as pool:
+        futs = [pool.submit(_run_batch, SCENE, d, h) for d, h in zip(dirs, halves) if h]
+        for f in futs:
+            assert all(f.result())
     cache.simulate(SCENE, sets)
+    assert cache.runs_done == len(pooled)
+    if pooled:
+        entry = cache._entry(scene_key(SCENE, list(pooled[-1])))
+        assert (check / "curve.csv").read_text() == (entry / "curve.csv").read_text()
     return cache_dir
 
 
