@@ -358,18 +358,12 @@ def _release_local(body: StalkBody, arrays: dict, info: dict, progress=None):
     except PackingFailed as err:
         raise SceneError(f"{_where('pith.release_to_rest')}: {err}; lower target_filling_rate, "
                          "or remove release_to_rest") from None
-    rho = np.hypot(x[:, 0], x[:, 1])
-    # the release pushes as much one way as the other: recentre on the section and the length
-    lo, hi = float(np.min(x[:, 2] - radius)), float(np.max(x[:, 2] + radius))
-    x[:, 2] += 0.5 * length - 0.5 * (lo + hi)
-    cx = 0.5 * (np.min(x[:, 0] - radius) + np.max(x[:, 0] + radius))
-    cy = 0.5 * (np.min(x[:, 1] - radius) + np.max(x[:, 1] + radius))
-    x[:, 0] -= cx
-    x[:, 1] -= cy
-    rho = np.hypot(x[:, 0], x[:, 1])
-    released_radius = float(np.max(rho + radius))
-    scale = a / released_radius
+    # the release pushes as much one way as the other: recentre the bounding box on the stalk's centre
     centre = np.array([0.0, 0.0, 0.5 * length])
+    lo, hi = np.min(x - radius[:, None], axis=0), np.max(x + radius[:, None], axis=0)
+    x -= 0.5 * (lo + hi) - centre
+    released_radius = float(np.max(np.hypot(x[:, 0], x[:, 1]) + radius))
+    scale = a / released_radius
     x = centre + (x - centre) * scale
     radius = radius * scale
     r3 = _cortex_radius(body) * scale
@@ -385,7 +379,7 @@ def _release_local(body: StalkBody, arrays: dict, info: dict, progress=None):
     out["grown_max_initial_overlap_m"] = float(info["max_initial_overlap_m"])
     out["grown_mean_initial_overlap_m"] = float(info["mean_initial_overlap_m"])
     out["released_diameter_m"] = 2.0 * released_radius
-    out["released_length_m"] = hi - lo
+    out["released_length_m"] = float(hi[2] - lo[2])
     out["release_scale"] = float(scale)
     out["pith_radius_scale"] = float(info.get("pith_radius_scale", 1.0)) * scale
     out.update({k: float(v) for k, v in stats.items()})
@@ -477,19 +471,16 @@ def build_stalk(
     _validate(body)
     if body.axis not in ("x", "y", "z"):
         raise SceneError(f"{_where('axis')}: {body.axis!r}; use 'x', 'y' or 'z'")
-    grown_inputs = _key_inputs(body, seed)
-
-    def grown():
-        # the grown packing keeps its own key, so a released build reuses a shipped or cached one
-        if body.cache:
-            return cached(grown_inputs, lambda: _build_local(body, seed, progress), cache_dir)[:2]
+    def grow():
         return _build_local(body, seed, progress)
 
+    def grow_and_release():
+        # the grown packing keeps its own key, so a released build reuses a shipped or cached one
+        grown = cached(_key_inputs(body, seed), grow, cache_dir)[:2] if body.cache else grow()
+        return _release_local(body, *grown, progress)
+
     inputs = _final_key_inputs(body, seed)
-    if body.release_to_rest:
-        build = lambda: _release_local(body, *grown(), progress)  # noqa: E731
-    else:
-        build = grown
+    build = grow_and_release if body.release_to_rest else grow
     if body.cache:
         arrays, info, hit, key = cached(inputs, build, cache_dir)
     else:
