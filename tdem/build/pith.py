@@ -212,11 +212,6 @@ class PithRegion:
     def volume_m3(self) -> float:
         return self.section_area_m2 * self.length
 
-    @property
-    def min_curvature_radius_m(self) -> float:
-        lo, hi = min(self.a, self.b), max(self.a, self.b)
-        return lo * lo / hi
-
     def depth(self, xy: np.ndarray) -> np.ndarray:
         """Distance of each point from the stalk surface, positive inside."""
         xy = np.asarray(xy, dtype=np.float64)
@@ -365,6 +360,75 @@ def max_overlap_ratio(x: np.ndarray, r: np.ndarray) -> tuple:
     return max(0.0, float(delta.max())), max(0.0, float(ratio.max()))
 
 
+class _Verlet:
+    """When the candidate pairs of a quench must be found again.
+
+    Two spheres that move d_i and d_j and grow by g each close their gap by
+    at most d_i + d_j + 2 g; the list holds every pair closer than ``skin``,
+    so it stays complete until twice the largest move plus twice the largest
+    growth passes the skin.
+    """
+
+    def __init__(self, skin: float, r_max: float = 0.0):
+        self.skin = skin
+        self.r_max = r_max
+        self.x_ref = None
+        self.s_ref = 1.0
+        self.rebuilds = 0
+
+    def stale(self, x: np.ndarray, s: float = 1.0) -> bool:
+        if self.x_ref is None:
+            return True
+        moved = 2.0 * float(np.sqrt(np.max(np.einsum("ij,ij->i", x - self.x_ref, x - self.x_ref))))
+        return moved + 2.0 * self.r_max * (s - self.s_ref) > self.skin
+
+    def candidates(self, x: np.ndarray, rs: np.ndarray, s: float = 1.0) -> np.ndarray:
+        self.x_ref = x.copy()
+        self.s_ref = s
+        self.rebuilds += 1
+        return pairs_within(x, rs, 1.0, self.skin, sort=False)
+
+
+class _OverlapFreeGrowth:
+    """The growth schedule of :func:`pack_region`: grow while the overlaps are small, then settle.
+
+    ``update`` returns True when the packing is done and raises
+    :class:`PackingFailed` on a jam (overlaps stuck above the gate while
+    growing) or a stall (overlaps no longer shrinking at full size).
+    """
+
+    def __init__(self, s: float, phi_target: float, goal: float, growth_gate: float, growth: float,
+                 stall_window: int):
+        self.s, self.phi_target, self.goal = s, phi_target, goal
+        self.gate, self.growth, self.window = growth_gate, growth, stall_window
+        self.last_growth = 0
+        self.best_ratio, self.best_at = math.inf, 0
+
+    def update(self, it: int, ratio: float) -> bool:
+        if self.s >= 1.0:
+            if ratio <= self.goal:
+                return True
+            if ratio < 0.98 * self.best_ratio:
+                self.best_ratio, self.best_at = ratio, it
+            elif it - self.best_at > self.window:
+                raise PackingFailed(f"overlaps stopped shrinking at {ratio:.3g} of the smaller radius", ratio, it)
+        elif ratio < self.gate:
+            self.s = min(1.0, self.s * (1.0 + self.growth))
+            self.last_growth = it
+            if self.s >= 1.0:
+                self.best_ratio, self.best_at = math.inf, it
+        elif it - self.last_growth > self.window // 4:
+            # overlaps stuck above the growth gate mean a jam, not slow
+            # relaxation, which the wider window at full size allows for
+            raise PackingFailed(
+                f"the spheres jammed near a solid fraction of {self.phi_target * self.s**3:.3f}, overlaps "
+                f"still {ratio:.2g} of the smaller radius, while growing to {self.phi_target:.3f}",
+                ratio,
+                it,
+            )
+        return False
+
+
 def pack_region(
     region: PithRegion,
     radius: np.ndarray,
@@ -390,68 +454,27 @@ def pack_region(
     s = min(1.0, (start_fraction / phi_target) ** (1.0 / 3.0)) if phi_target > 0 else 1.0
     x = region.sample(rng, r)
     v = np.zeros_like(x)
-
-    r_min, r_max = float(r.min()), float(r.max())
-    skin = 0.4 * r_min
     # the pair list holds every overlapping pair, so the ratio seen here is
     # exact; the margin only absorbs rounding before the final check
-    goal = 0.95 * tolerance
-    last_growth = 0
-    rebuilds = 0
-
+    schedule = _OverlapFreeGrowth(s, phi_target, 0.95 * tolerance, growth_gate, growth, stall_window)
+    verlet = _Verlet(0.4 * float(r.min()), float(r.max()))
     # the unit "mass" and unit stiffness per contact make the stable step about 2 / sqrt(2 z) ~ 0.4
     fire = _Fire(dt_max=0.35)
-
     pairs = None
-    x_ref = None
-    s_ref = s
-    best_ratio, best_at = math.inf, 0
     ratio = math.inf
     it = 0
     for it in range(1, max_iterations + 1):
-        rs = s * r
-        if pairs is None or (
-            2.0 * float(np.sqrt(np.max(np.einsum("ij,ij->i", x - x_ref, x - x_ref))))
-            + 2.0 * r_max * (s - s_ref)
-            > skin
-        ):
-            pairs = _PairList(pairs_within(x, rs, 1.0, skin, sort=False), r, n)
-            x_ref = x.copy()
-            s_ref = s
-            rebuilds += 1
+        s = schedule.s
+        if verlet.stale(x, s):
+            pairs = _PairList(verlet.candidates(x, s * r, s), r, n)
         f, ratio = pairs.forces(x, s)
-
-        if s >= 1.0:
-            if ratio <= goal:
-                break
-            if ratio < 0.98 * best_ratio:
-                best_ratio, best_at = ratio, it
-            elif it - best_at > stall_window:
-                raise PackingFailed(
-                    f"overlaps stopped shrinking at {ratio:.3g} of the smaller radius",
-                    ratio,
-                    it,
-                )
-        elif ratio < growth_gate:
-            s = min(1.0, s * (1.0 + growth))
-            last_growth = it
-            if s >= 1.0:
-                best_ratio, best_at = math.inf, it
-        elif it - last_growth > stall_window // 4:
-            # overlaps stuck above the growth gate mean a jam, not slow
-            # relaxation, which the wider window at full size allows for
-            raise PackingFailed(
-                f"the spheres jammed near a solid fraction of {phi_target * s**3:.3f}, overlaps "
-                f"still {ratio:.2g} of the smaller radius, while growing to {phi_target:.3f}",
-                ratio,
-                it,
-            )
-
+        if schedule.update(it, ratio):
+            break
         v = fire.advance(x, v, f)
-        moved = region.project(x, s * r)
+        moved = region.project(x, schedule.s * r)
         v[moved] = 0.0
         if progress is not None and it % 500 == 0:
-            progress(it, s, ratio)
+            progress(it, schedule.s, ratio)
     else:
         raise PackingFailed(
             f"no overlap-free packing after {max_iterations} iterations "
@@ -468,7 +491,7 @@ def pack_region(
         )
     return x, {
         "iterations": it,
-        "neighbour_rebuilds": rebuilds,
+        "neighbour_rebuilds": verlet.rebuilds,
         "pack_time_s": time.perf_counter() - t0,
         "max_overlap_m": final_m,
         "max_overlap_ratio": final_ratio,
@@ -521,6 +544,39 @@ def _soft_boundary(reg: PithRegion, x: np.ndarray, r: np.ndarray):
     return f, (np.concatenate(mags) if mags else np.zeros(0))
 
 
+class _ConfinedPith:
+    """The forces of :func:`pack_compressed` (lengths in units of the median pith radius).
+
+    Free spheres after ``n_fixed`` fixed ones; pairs of two fixed spheres are
+    left out (nothing moves them), the soft boundary confines the free ones.
+    """
+
+    def __init__(self, region: PithRegion, r_free: np.ndarray, fixed_x: np.ndarray, fixed_r: np.ndarray,
+                 overlap_free: float):
+        self.region = region
+        self.r_free, self.fixed_x, self.n_fixed = r_free, fixed_x, len(fixed_r)
+        self.movable = np.concatenate([np.zeros(self.n_fixed, bool), np.ones(len(r_free), bool)])
+        self.r_all = np.concatenate([fixed_r, r_free])
+        self.overlap_free = overlap_free
+        self.verlet = _Verlet(0.4 * float(r_free.min()), float(r_free.max()))
+        self.pairs = self.pi = self.pj = None
+
+    def forces(self, x: np.ndarray, s: float):
+        """(forces on every sphere, force imbalance) with the free radii scaled by ``s``."""
+        rs = self.r_all.copy()
+        rs[self.n_fixed:] *= s
+        if self.verlet.stale(x, s):
+            cand = self.verlet.candidates(x, rs, s)
+            cand = cand[self.movable[cand[:, 0]] | self.movable[cand[:, 1]]]
+            self.pairs = _PairList(cand, self.r_all, len(self.r_all))
+            self.pi, self.pj = cand[:, 0], cand[:, 1]
+        pi, pj = self.pi, self.pj
+        f, delta, fmag = _hertz_forces(self.pairs.b, self.pairs.bt, pi, pj, x, rs, self.movable)
+        f_wall, wall_mag = _soft_boundary(self.region, x[self.n_fixed:], s * self.r_free)
+        f[self.n_fixed:] += f_wall
+        return f, _imbalance(f, fmag, wall_mag, delta / np.minimum(rs[pi], rs[pj]), self.overlap_free)
+
+
 def pack_compressed(
     region: PithRegion,
     radius: np.ndarray,
@@ -549,10 +605,8 @@ def pack_compressed(
     force), so the spheres keep growing after they jam. The fixed spheres (the
     cortex) are obstacles that confine the pith; at full size the quench goes
     on until the imbalance is below ``final_balance`` or ``max_iterations``.
-    The centres start uniformly in the region inset by ``start_inset`` (by
-    default the region's own), clear of the fixed spheres: a centre drawn
-    inside the cortex layer can sit on a cortex ring's plane, where the
-    cortex pushes cancel, and stay wedged between two cortex spheres.
+    The centres start in the region inset by ``start_inset``, clear of the
+    cortex: one drawn on a cortex ring's plane stays wedged there.
 
     Returns ``(positions (N, 3), stats)``; lengths are scaled by the median
     radius inside, so the FIRE step is the same for any sphere size.
@@ -567,53 +621,18 @@ def pack_compressed(
     unit = float(np.median(r))
     reg = PithRegion(region.a / unit, region.b / unit, region.inset / unit, region.length / unit,
                      centre_bound=region.centre_bound)
-    r_free = r / unit
-    n_fixed = len(fixed_radius)
-    fixed_x = np.asarray(fixed_position, dtype=np.float64).reshape(-1, 3) / unit
-    fixed_r = np.asarray(fixed_radius, dtype=np.float64) / unit
-    movable = np.concatenate([np.zeros(n_fixed, bool), np.ones(n, bool)])
-    r_all = np.concatenate([fixed_r, r_free])
-
+    pith = _ConfinedPith(reg, r / unit, np.asarray(fixed_position, dtype=np.float64).reshape(-1, 3) / unit,
+                         np.asarray(fixed_radius, dtype=np.float64) / unit, overlap_free)
+    r_free, n_fixed, fixed_x = pith.r_free, pith.n_fixed, pith.fixed_x
     solid = float(_sphere_volume(r_free).sum())
-    free_volume = reg.volume_m3
-    s = min(1.0, (start_fraction * free_volume / solid) ** (1.0 / 3.0)) if solid > 0 else 1.0
+    s = min(1.0, (start_fraction * reg.volume_m3 / solid) ** (1.0 / 3.0)) if solid > 0 else 1.0
     start = reg if start_inset is None else PithRegion(reg.a, reg.b, start_inset / unit, reg.length)
-    x_free = start.sample(rng, s * r_free)
-    x = np.concatenate([fixed_x, x_free])
+    x = np.concatenate([fixed_x, start.sample(rng, s * r_free)])
     v = np.zeros_like(x)
-    skin = 0.4 * float(r_free.min())
-    r_max = float(r_free.max())
-
     fire = _Fire(dt_max=0.5)
-    pairs = x_ref = None
-    s_ref = s
-    imbalance = math.inf
-    rebuilds = 0
-    last_growth = 0
-    it = 0
+    imbalance, last_growth, it = math.inf, 0, 0
     for it in range(1, max_iterations + 1):
-        rs = r_all.copy()
-        rs[n_fixed:] *= s
-        if pairs is None or (
-            2.0 * float(np.sqrt(np.max(np.einsum("ij,ij->i", x - x_ref, x - x_ref))))
-            + 2.0 * r_max * (s - s_ref) > skin
-        ):
-            cand = pairs_within(x, rs, 1.0, skin, sort=False)
-            cand = cand[movable[cand[:, 0]] | movable[cand[:, 1]]]
-            pairs = _PairList(cand, r_all, len(r_all))
-            pi, pj = cand[:, 0], cand[:, 1]
-            x_ref = x.copy()
-            s_ref = s
-            rebuilds += 1
-        f, delta, fmag = _hertz_forces(pairs.b, pairs.bt, pi, pj, x, rs, movable)
-        f_wall, wall_mag = _soft_boundary(reg, x[n_fixed:], s * r_free)
-        f[n_fixed:] += f_wall
-        touching = fmag > 0.0
-        mean_contact = float(np.concatenate([fmag[touching], wall_mag]).mean()) if np.any(touching) else 0.0
-        net = float(np.sqrt(np.max(np.einsum("ij,ij->i", f, f)))) if n else 0.0
-        imbalance = net / mean_contact if mean_contact > 0.0 else 0.0
-        if delta.size and float(np.max(delta / np.minimum(rs[pi], rs[pj]))) < overlap_free:
-            imbalance = 0.0   # a few contacts at round-off overlap: nothing to balance
+        f, imbalance = pith.forces(x, s)
         if s >= 1.0:
             if imbalance <= final_balance:
                 break
@@ -622,7 +641,6 @@ def pack_compressed(
             # anyway (a slow, steady compression); the final quench balances it
             s = min(1.0, s * (1.0 + growth))
             last_growth = it
-
         v = fire.advance(x, v, f)
         x[:n_fixed] = fixed_x
         v[:n_fixed] = 0.0
@@ -634,10 +652,21 @@ def pack_compressed(
             f"(force imbalance {imbalance:.3g} of the mean contact force)", imbalance, it)
     return x[n_fixed:] * unit, {
         "iterations": it,
-        "neighbour_rebuilds": rebuilds,
+        "neighbour_rebuilds": pith.verlet.rebuilds,
         "pack_time_s": time.perf_counter() - t0,
         "force_imbalance": float(imbalance),
     }
+
+
+def _imbalance(f: np.ndarray, fmag: np.ndarray, wall_mag: np.ndarray, overlap_ratio: np.ndarray,
+               overlap_free: float) -> float:
+    """Largest net force on a sphere over the mean contact force (spheres and walls)."""
+    touching = fmag > 0.0
+    mean_contact = float(np.concatenate([fmag[touching], wall_mag]).mean()) if np.any(touching) else 0.0
+    net = float(np.sqrt(np.max(np.einsum("ij,ij->i", f, f))))
+    if overlap_ratio.size and float(np.max(overlap_ratio)) < overlap_free:
+        return 0.0   # a few contacts at round-off overlap: nothing to balance
+    return net / mean_contact if mean_contact > 0.0 else 0.0
 
 
 def release_to_rest(
@@ -673,16 +702,14 @@ def release_to_rest(
     movable = np.ones(n, bool)
     v = np.zeros_like(x)
     fire = _Fire(dt_max=0.5)
-    skin = 0.4 * float(rs.min())
-    x_ref = None
+    verlet = _Verlet(0.4 * float(rs.min()))
     largest = math.inf
     it = 0
     for it in range(1, max_iterations + 1):
-        if x_ref is None or 2.0 * float(np.sqrt(np.max(np.einsum("ij,ij->i", x - x_ref, x - x_ref)))) > skin:
-            cand = pairs_within(x, rs, 1.0, skin, sort=False)
+        if verlet.stale(x):
+            cand = verlet.candidates(x, rs)
             pairs = _PairList(cand, rs, n)
             pi, pj = cand[:, 0], cand[:, 1]
-            x_ref = x.copy()
         f, delta, _ = _hertz_forces(pairs.b, pairs.bt, pi, pj, x, rs, movable)
         largest = float(np.max(delta / np.minimum(rs[pi], rs[pj]))) if delta.size else 0.0
         if largest < overlap_free:
