@@ -80,6 +80,16 @@ LONGEST_FIRST = ["test_loop.py", "test_vulkan.py", "test_calibrate_mini.py", "te
                  "test_backends.py", "test_precision.py"]
 
 
+# Files whose fixtures or tests step whole specimens (the mini or coarse stalk) or sweeps of
+# runs: marked `simulation`, left out of the quick default run (pyproject.toml addopts)
+SIMULATION_FILES = {"test_loop.py", "test_vulkan.py", "test_calibrate_mini.py", "test_ensemble.py",
+                    "test_orss_compression.py", "test_viewer.py", "test_benchmarks_smoke.py",
+                    "test_engine_reuse.py", "test_scenes.py", "test_reliability.py"}
+
+
 def pytest_collection_modifyitems(session, config, items):
+    for item in items:
+        if item.path.name in SIMULATION_FILES:
+            item.add_marker(pytest.mark.simulation)
     rank = {name: k for k, name in enumerate(LONGEST_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))   # stable: order within a file kept
