@@ -71,13 +71,24 @@ def write_vtu_snapshot(out_dir, index: int, time_s: float, state: Mapping, bonds
     sizes_m (n,2) and optionally forces_N (n,3) (see :func:`walls_from_sim`), or None.
     Returns ``(time_s, [file names])``, an entry for :func:`write_pvd`.
     """
-    import meshio
-
     out_dir = Path(out_dir)
     tag = f"{int(index):05d}"
-    files = []
-
     position = np.asarray(state["position"], dtype=np.float64).reshape(-1, 3)
+    meshes = {"particles": _particle_mesh(state, position),
+              "bonds": _bond_mesh(bonds, position) if bonds is not None else None,
+              "walls": _wall_mesh(walls) if walls is not None else None}
+    files = []
+    for part in PARTS:
+        if meshes[part] is not None:
+            name = f"{part}_{tag}.vtu"
+            _write_mesh_atomic(out_dir / name, meshes[part])
+            files.append(name)
+    return (float(time_s), files)
+
+
+def _particle_mesh(state: Mapping, position: np.ndarray):
+    import meshio
+
     n = len(position)
     velocity = np.asarray(state["velocity"], dtype=np.float64).reshape(n, 3)
     point_data = {
@@ -90,64 +101,55 @@ def write_vtu_snapshot(out_dir, index: int, time_s: float, state: Mapping, bonds
         point_data["angular_velocity_rad_per_s"] = np.asarray(state["angular_velocity"], dtype=np.float64).reshape(n, 3)
     if "material" in state:
         point_data["material"] = np.asarray(state["material"], dtype=np.int32).reshape(n)
-    particles = meshio.Mesh(
-        points=position,
-        cells=[("vertex", np.arange(n, dtype=np.int64).reshape(n, 1))],
-        point_data=point_data,
-    )
-    name = f"particles_{tag}.vtu"
-    _write_mesh_atomic(out_dir / name, particles)
-    files.append(name)
+    return meshio.Mesh(points=position, cells=[("vertex", np.arange(n, dtype=np.int64).reshape(n, 1))],
+                       point_data=point_data)
 
-    if bonds is not None:
-        i = np.asarray(_get(bonds, "i"), dtype=np.int64).reshape(-1)
-        if len(i):
-            j = np.asarray(_get(bonds, "j"), dtype=np.int64).reshape(-1)
-            intact = np.asarray(_get(bonds, "intact"), dtype=bool).reshape(-1)
-            normal_ratio = np.asarray(_get(bonds, "normal_ratio"), dtype=np.float64).reshape(-1)
-            shear_ratio = np.asarray(_get(bonds, "shear_ratio"), dtype=np.float64).reshape(-1)
-            m = len(i)
-            cell_data = {
-                "stress_ratio": [np.maximum(np.maximum(normal_ratio, np.abs(shear_ratio)), 0.0)],
-                "normal_ratio": [normal_ratio],
-                "shear_ratio": [shear_ratio],
-                "broken": [(~intact).astype(np.int32)],
-            }
-            for key, dtype, fill in (("break_mode", np.int32, None), ("break_time_s", np.float64, np.nan),
-                                     ("separation_ratio", np.float64, np.nan)):
-                try:
-                    cell_data[key] = [np.asarray(_get(bonds, key), dtype=dtype).reshape(m)]
-                except (KeyError, AttributeError):
-                    if key == "break_mode":
-                        cell_data[key] = [(~intact).astype(np.int32)]
-                    else:
-                        cell_data[key] = [np.full(m, fill)]
-            mesh = meshio.Mesh(points=position, cells=[("line", np.stack([i, j], axis=1))], cell_data=cell_data)
-            name = f"bonds_{tag}.vtu"
-            _write_mesh_atomic(out_dir / name, mesh)
-            files.append(name)
 
-    if walls is not None:
-        points = np.asarray(walls["points_m"], dtype=np.float64).reshape(-1, 3)
-        nw = len(points)
-        if nw:
-            normals = np.asarray(walls["normals"], dtype=np.float64).reshape(nw, 3)
-            normals = normals / np.linalg.norm(normals, axis=1, keepdims=True)
-            sizes = np.asarray(walls["sizes_m"], dtype=np.float64).reshape(nw, 2)
-            corners = np.concatenate([wall_corners(points[k], normals[k], sizes[k]) for k in range(nw)])
-            cell_data = {"wall_index": [np.arange(nw, dtype=np.int32)], "normal": [normals]}
-            forces = walls.get("forces_N") if isinstance(walls, Mapping) else None
-            if forces is not None:
-                cell_data["force_N"] = [np.asarray(forces, dtype=np.float64).reshape(nw, 3)]
-            mesh = meshio.Mesh(
-                points=corners,
-                cells=[("quad", np.arange(4 * nw, dtype=np.int64).reshape(nw, 4))],
-                cell_data=cell_data,
-            )
-            name = f"walls_{tag}.vtu"
-            _write_mesh_atomic(out_dir / name, mesh)
-            files.append(name)
-    return (float(time_s), files)
+def _bond_mesh(bonds, position: np.ndarray):
+    """Bonds as lines between particle centres; None when there are none."""
+    import meshio
+
+    i = np.asarray(_get(bonds, "i"), dtype=np.int64).reshape(-1)
+    if not len(i):
+        return None
+    j = np.asarray(_get(bonds, "j"), dtype=np.int64).reshape(-1)
+    intact = np.asarray(_get(bonds, "intact"), dtype=bool).reshape(-1)
+    normal_ratio = np.asarray(_get(bonds, "normal_ratio"), dtype=np.float64).reshape(-1)
+    shear_ratio = np.asarray(_get(bonds, "shear_ratio"), dtype=np.float64).reshape(-1)
+    m = len(i)
+    cell_data = {
+        "stress_ratio": [np.maximum(np.maximum(normal_ratio, np.abs(shear_ratio)), 0.0)],
+        "normal_ratio": [normal_ratio],
+        "shear_ratio": [shear_ratio],
+        "broken": [(~intact).astype(np.int32)],
+    }
+    for key, dtype, fill in (("break_mode", np.int32, None), ("break_time_s", np.float64, np.nan),
+                             ("separation_ratio", np.float64, np.nan)):
+        try:
+            cell_data[key] = [np.asarray(_get(bonds, key), dtype=dtype).reshape(m)]
+        except (KeyError, AttributeError):
+            cell_data[key] = [(~intact).astype(np.int32)] if key == "break_mode" else [np.full(m, fill)]
+    return meshio.Mesh(points=position, cells=[("line", np.stack([i, j], axis=1))], cell_data=cell_data)
+
+
+def _wall_mesh(walls: Mapping):
+    """Walls as quads of their drawn size; None when there are none."""
+    import meshio
+
+    points = np.asarray(walls["points_m"], dtype=np.float64).reshape(-1, 3)
+    nw = len(points)
+    if not nw:
+        return None
+    normals = np.asarray(walls["normals"], dtype=np.float64).reshape(nw, 3)
+    normals = normals / np.linalg.norm(normals, axis=1, keepdims=True)
+    sizes = np.asarray(walls["sizes_m"], dtype=np.float64).reshape(nw, 2)
+    corners = np.concatenate([wall_corners(points[k], normals[k], sizes[k]) for k in range(nw)])
+    cell_data = {"wall_index": [np.arange(nw, dtype=np.int32)], "normal": [normals]}
+    forces = walls.get("forces_N") if isinstance(walls, Mapping) else None
+    if forces is not None:
+        cell_data["force_N"] = [np.asarray(forces, dtype=np.float64).reshape(nw, 3)]
+    return meshio.Mesh(points=corners, cells=[("quad", np.arange(4 * nw, dtype=np.int64).reshape(nw, 4))],
+                       cell_data=cell_data)
 
 
 def write_pvd(out_dir, entries: Iterable[Tuple[float, Sequence[str]]], name: str = PVD_NAME) -> Path:
