@@ -19,6 +19,7 @@ COMMAND_MODULES = (
     "tdem.run",
     "tdem.viewer.cli",
     "tdem.doe.cli",
+    "tdem.measure.cli",
     "tdem.loop.cli",
 )
 

@@ -1,4 +1,4 @@
-"""tdem.loop.bending and `tdem measured --bending`: paper eqs 4-6, Tables 1-2.
+"""tdem.measure.bending and `tdem measured --bending`: paper eqs 4-6, Tables 1-2.
 
 Published values: Table 1 (second moment mm^4, loading force N at 8 mm
 deflection, span 75 mm, E in 1e6 Pa), Table 2 (G of ORSS 4.56e6 Pa with
@@ -16,7 +16,7 @@ from scipy import integrate
 
 from tdem.cli import main
 from tdem.errors import DataError
-from tdem.loop import bending as b
+from tdem.measure import bending as b
 
 TABLE1 = Path(__file__).parents[1] / "doe" / "paper" / "table1_three_point_bending.csv"
 

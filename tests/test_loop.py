@@ -342,7 +342,7 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
 
 
 def test_summary_statistics_loop(sims):
-    from tdem.loop.measured import MeasuredSummary, Stat
+    from tdem.measure.measured import MeasuredSummary, Stat
 
     specs = _specimens(sims)
     sc = [lp.scalars(s.displacement_mm, s.force_N) for s in specs]

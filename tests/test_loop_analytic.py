@@ -289,7 +289,7 @@ def test_cli_without_free_prints_defaults_and_writes_a_complete_report(tmp_path,
 
 
 def test_measured_diameters_are_used_not_fitted(tmp_path):
-    from tdem.loop import measured as m
+    from tdem.measure import measured as m
 
     # cortex bonds 3x stiffer, diameters 14.9 - 15.35 mm given per specimen
     diam = [14.9, 15.35, 15.1, 15.0, 15.25, 14.95]

@@ -1,4 +1,4 @@
-"""tdem.loop.measured and `tdem measured`: reading test-machine exports.
+"""tdem.measure.measured and `tdem measured`: reading test-machine exports.
 
 No real exports were available, so the fixtures below are written by hand
 from the layouts these programs produce, filled with an analytic curve
@@ -29,7 +29,7 @@ import pytest
 
 from tdem.cli import main
 from tdem.errors import DataError
-from tdem.loop import measured as m
+from tdem.measure import measured as m
 from tdem.measure.curve import initial_stiffness
 
 G0 = 9.80665

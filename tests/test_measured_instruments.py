@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 
 from tdem.cli import main
-from tdem.loop import measured as m
+from tdem.measure import measured as m
 from tdem.measure.curve import find_rupture
 
 G0 = 9.80665

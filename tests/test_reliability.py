@@ -156,7 +156,7 @@ def test_random_scene_documents_load_or_fail_cleanly(text):
 def test_random_measured_files_read_or_fail_cleanly(rows, header):
     import tempfile
 
-    from tdem.loop.measured import read_measured
+    from tdem.measure.measured import read_measured
 
     with tempfile.TemporaryDirectory() as d:
         p = Path(d) / "curve.csv"

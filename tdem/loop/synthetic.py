@@ -22,7 +22,7 @@ from typing import Sequence, Tuple
 import numpy as np
 
 from tdem.loop import effects as fx
-from tdem.loop.measured import Specimen
+from tdem.measure.measured import Specimen
 from tdem.measure.curve import resample
 
 
@@ -50,7 +50,7 @@ def make_specimen(name: str, displacement_mm, force_N, rng: np.random.Generator,
 
 
 def write_csv(path, spec: Specimen) -> Path:
-    """One specimen as a two-column CSV that :func:`tdem.loop.measured.read_measured` reads."""
+    """One specimen as a two-column CSV that :func:`tdem.measure.measured.read_measured` reads."""
     from tdem.io import write_text
 
     lines = ["Distance (mm),Force (N)"]

@@ -14,7 +14,7 @@ The paper reads F at delta = 8 mm on a linear fit over 0-8 mm, span 75 mm
 Input is either a **table** (one row per specimen: a loading force, a second
 moment of area or a diameter, and optionally deflection, span and a name or
 number; the header names a second-moment or diameter column) or **curves**
-(any file :func:`tdem.loop.measured.read_measured` reads). A curve's
+(any file :func:`tdem.measure.measured.read_measured` reads). A curve's
 bending stiffness F/delta is the least-squares slope through the origin of
 the rows up to ``fit_to`` displacement (default 8 mm) and before the peak
 force. Values missing from the table come from the options (span,
@@ -31,7 +31,7 @@ from typing import List, Optional
 import numpy as np
 
 from tdem.errors import DataError
-from tdem.loop import measured as _m
+from tdem.measure import measured as _m
 
 AREA_MOMENT_UNITS_M4 = {"mm4": 1e-12, "mm^4": 1e-12, "cm4": 1e-8, "cm^4": 1e-8,
                         "m4": 1.0, "m^4": 1.0}
