@@ -117,7 +117,13 @@ def _ellipse_overrides(geo: SceneGeometry):
 def build_catalogue(geo: SceneGeometry, rupture_displacement_mm: float,
                     rupture_force_N: float) -> Dict[str, Candidate]:
     """All candidates; chain-parameter bounds scale with the measured rupture point."""
-    d_ref, f_ref = float(rupture_displacement_mm), float(rupture_force_N)
+    cands = (_chain_candidates(geo, float(rupture_displacement_mm), float(rupture_force_N))
+             + _specimen_candidates(geo) + [_noise_candidate()])
+    return {c.name: c for c in cands}
+
+
+def _chain_candidates(geo: SceneGeometry, d_ref: float, f_ref: float) -> List[Candidate]:
+    """The measuring chain's effects, applied to the simulated curve (bounds from the rupture point)."""
     c_max = 0.5 * d_ref / f_ref
     D = geo.diameter_mm
 
@@ -131,7 +137,7 @@ def build_catalogue(geo: SceneGeometry, rupture_displacement_mm: float,
     def diameter_chain(v):
         return [(fx.DiameterScaling(D), {"diameter_mm": v["diameter_mm"], "length_ratio": 1.0})]
 
-    cands = [
+    return [
         Candidate(
             "frame_compliance", KIND_CHAIN,
             "machine frame, load cell and fixtures in series with the specimen (linear spring)",
@@ -155,6 +161,12 @@ def build_catalogue(geo: SceneGeometry, rupture_displacement_mm: float,
             "scale by D / D_model, initial slope unchanged",
             (FreeParam("diameter_mm", "mm", 0.85 * D, 1.15 * D, D, (), "specimen diameter"),),
             chain=diameter_chain),
+    ]
+
+
+def _specimen_candidates(geo: SceneGeometry) -> List[Candidate]:
+    """Effects inside the specimen: scene keys the surrogate's design runs vary."""
+    return [
         Candidate(
             "elliptical_section", KIND_SPECIMEN,
             "elliptical cross-section of equal area: loaded axis D sqrt(r), the other D / sqrt(r)",
@@ -192,13 +204,15 @@ def build_catalogue(geo: SceneGeometry, rupture_displacement_mm: float,
             "post-peak decline",
             (FreeParam("bond.strength_scatter", "-", 0.0, 0.6, 0.0, (0.3, 0.6),
                        "coefficient of variation of the per-bond strength multiplier"),)),
-        Candidate(
-            "measurement_noise", KIND_NOISE,
-            "load-cell noise (white, Gaussian); estimated from the measured curves, not fitted",
-            "zero-mean scatter with no trend; raises the NRMSE floor, moves no feature",
-            (FreeParam("force_sd_N", "N", 0.0, math.inf, 0.0, (), "force noise sd"),)),
     ]
-    return {c.name: c for c in cands}
+
+
+def _noise_candidate() -> Candidate:
+    return Candidate(
+        "measurement_noise", KIND_NOISE,
+        "load-cell noise (white, Gaussian); estimated from the measured curves, not fitted",
+        "zero-mean scatter with no trend; raises the NRMSE floor, moves no feature",
+        (FreeParam("force_sd_N", "N", 0.0, math.inf, 0.0, (), "force noise sd"),))
 
 
 def describe(catalogue: Mapping[str, Candidate]) -> str:

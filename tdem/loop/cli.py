@@ -130,32 +130,69 @@ def _read_loop_config(path) -> dict:
 
 
 def run_loop_cli(args) -> int:
-    from tdem.loop import catalogue as cat
-
     if args.list_effects:
-        geo = cat.SceneGeometry(15.0, (0.0, 0.0, 7.5), 1, (0.0, 0.0, 15.02), 0.0)
-        if args.scene:
-            from tdem.scene import load_scene
-            geo = cat.scene_geometry(load_scene(args.scene))
-        print("tdem loop effect catalogue (chain-effect bounds scale with the measured rupture point; "
-              "shown for rupture at 1 mm and 1 N)\n")
-        print(cat.describe(cat.build_catalogue(geo, 1.0, 1.0)))
-        return 0
+        return _list_effects(args.scene)
     has_stats = args.rupture_force is not None or args.rupture_displacement is not None
     missing = [o for o, v in (("--scene", args.scene), ("--measured", args.measured or has_stats),
                               ("--out", args.out)) if not v]
     if missing:
         raise DataError(f"tdem loop needs {', '.join(missing)} (or --list-effects)")
     from tdem.loop import loop as lp
-    from tdem.measure import measured as m
-    from tdem.loop import report as rp
 
     conf = _read_loop_config(args.config) if args.config else {}
     where = args.config or "the command line"
+    free = _free_params(args, conf, where)
+    levels = _levels(args, conf)
+    seeds, level_seeds = _seeds(args, conf, where)
+    summary = _summary_source(args, has_stats)
+    out = Path(args.out)
+    # each setting: the command line, else the [loop] file, else LoopConfig's default (the one
+    # set of defaults, shared with the Python API)
+    cfg = lp.LoopConfig(
+        scene_path=args.scene, free=free,
+        candidates=args.effects.split(",") if args.effects else conf.get("effects"),
+        levels=levels, seeds=tuple(seeds), level_seeds=level_seeds,
+        cross_validate=not args.no_cross_validate and _setting(None, conf, "cross_validate", bool, where),
+        holdout=_setting(args.holdout, conf, "holdout", int, where),
+        alpha=_setting(args.alpha, conf, "alpha", float, where),
+        workers=_setting(args.workers, conf, "workers", int, where),
+        cache_dir=str(args.cache or lp.default_cache_dir(out)),
+        base_overrides=_base_overrides(args, conf),
+        verify_runs=_setting(args.verify_runs, conf, "verify_runs", int, where),
+        n_bins=_setting(None, conf, "n_bins", int, where), n_grid=_setting(None, conf, "n_grid", int, where),
+        null_replicates=_setting(args.null_replicates, conf, "null_replicates", int, where))
+    _check_counts(cfg, where)
+    if summary is not None:
+        return _run_summary_loop(cfg, summary, out)
+    return _run_curve_loop(args, conf, cfg, out)
+
+
+def _list_effects(scene_path) -> int:
+    from tdem.loop import catalogue as cat
+
+    geo = cat.SceneGeometry(15.0, (0.0, 0.0, 7.5), 1, (0.0, 0.0, 15.02), 0.0)
+    if scene_path:
+        from tdem.scene import load_scene
+        geo = cat.scene_geometry(load_scene(scene_path))
+    print("tdem loop effect catalogue (chain-effect bounds scale with the measured rupture point; "
+          "shown for rupture at 1 mm and 1 N)\n")
+    print(cat.describe(cat.build_catalogue(geo, 1.0, 1.0)))
+    return 0
+
+
+def _base_overrides(args, conf: dict) -> tuple:
+    """Overrides of every simulation: the [loop] file's ``set``, then the command line's."""
+    return tuple(list(conf.get("set", [])) + list(args.set_))
+
+
+def _free_params(args, conf: dict, where: str) -> list:
+    """The base parameters: --free, else the [loop] file's ``free``, else the scene's defaults."""
+    from tdem.loop import loop as lp
+
     free = [lp.parse_free(t) for t in args.free]
     if not free and conf.get("free") is not None:
         if isinstance(conf["free"], list) and all(isinstance(k, str) for k in conf["free"]):
-            free = lp.default_free(args.scene, conf["free"], list(conf.get("set", [])) + list(args.set_))
+            free = lp.default_free(args.scene, conf["free"], _base_overrides(args, conf))
         elif isinstance(conf["free"], dict):
             for k, v in conf["free"].items():
                 if not (isinstance(v, list) and len(v) in (2, 3)):
@@ -164,16 +201,18 @@ def run_loop_cli(args) -> int:
         else:
             raise DataError(f"{where}: free must be a list of scene keys or a table {{key = [lo, hi]}}")
     if not free:
-        free = lp.default_free(args.scene, None, list(conf.get("set", [])) + list(args.set_))
+        free = lp.default_free(args.scene, None, _base_overrides(args, conf))
         listed = bool(lp.scene_calibration_free(args.scene))
         print(("no --free given: fitting the scene's [calibration] free keys " if listed else
                "no --free given: fitting the default base parameters ")
               + ", ".join(f"{p.name} = {p.lower:.4g}:{p.upper:.4g}" for p in free)
               + " (scene units; --free KEY=LO:HI or a [calibration] table chooses others)")
-    effects = args.effects.split(",") if args.effects else conf.get("effects")
-    levels = {}
-    for k, v in (conf.get("levels") or {}).items():
-        levels[k] = tuple(float(x) for x in v)
+    return free
+
+
+def _levels(args, conf: dict) -> dict:
+    """Surrogate design levels: the [loop] file's, then --levels KEY=V1,V2 over them."""
+    levels = {k: tuple(float(x) for x in v) for k, v in (conf.get("levels") or {}).items()}
     for t in args.levels:
         k, sep, vs = t.partition("=")
         try:
@@ -182,6 +221,11 @@ def run_loop_cli(args) -> int:
             raise DataError(f"--levels {t!r}: expected KEY=V1,V2 with numbers") from None
         if not sep:
             raise DataError(f"--levels {t!r}: expected KEY=V1,V2")
+    return levels
+
+
+def _seeds(args, conf: dict, where: str):
+    """The packing seeds at the surrogate centre and how many of them run at each level."""
     seeds = list(conf.get("seeds", _default("seeds")))
     if args.seeds:
         try:
@@ -196,35 +240,31 @@ def run_loop_cli(args) -> int:
     if not 1 <= level_seeds <= len(seeds):
         raise DataError(f"--level-seeds {level_seeds}: must lie between 1 and the number of --seeds "
                         f"({len(seeds)})")
+    return seeds, level_seeds
+
+
+def _summary_source(args, has_stats: bool):
+    """Summary statistics to fit instead of curves (a .toml/.json file or the options), or None."""
+    from tdem.measure import measured as m
+
     files = list(args.measured or [])
     summary_files = [f for f in files if Path(f).suffix.lower() in (".toml", ".json")]
     if summary_files and (len(summary_files) != len(files) or len(files) > 1 or has_stats):
         raise DataError("give either measured curve files or one source of summary statistics "
                         "(one .toml/.json file or --rupture-force ...), not both")
-    summary = None
     if summary_files:
         summary = m.read_summary(summary_files[0])
         if args.n is not None:
             summary = m.MeasuredSummary(summary.source, args.n, summary.quantities)
-    elif has_stats:
+        return summary
+    if has_stats:
         if files:
             raise DataError("give either measured curve files or --rupture-force ..., not both")
-        summary = m.summary_from_options(args.rupture_force, args.rupture_displacement, None, None, args.n)
-    out = Path(args.out)
-    # each setting: the command line, else the [loop] file, else LoopConfig's default (the one
-    # set of defaults, shared with the Python API)
-    cfg = lp.LoopConfig(
-        scene_path=args.scene, free=free, candidates=effects, levels=levels, seeds=tuple(seeds),
-        level_seeds=level_seeds,
-        cross_validate=not args.no_cross_validate and _setting(None, conf, "cross_validate", bool, where),
-        holdout=_setting(args.holdout, conf, "holdout", int, where),
-        alpha=_setting(args.alpha, conf, "alpha", float, where),
-        workers=_setting(args.workers, conf, "workers", int, where),
-        cache_dir=str(args.cache or lp.default_cache_dir(out)),
-        base_overrides=tuple(list(conf.get("set", [])) + list(args.set_)),
-        verify_runs=_setting(args.verify_runs, conf, "verify_runs", int, where),
-        n_bins=_setting(None, conf, "n_bins", int, where), n_grid=_setting(None, conf, "n_grid", int, where),
-        null_replicates=_setting(args.null_replicates, conf, "null_replicates", int, where))
+        return m.summary_from_options(args.rupture_force, args.rupture_displacement, None, None, args.n)
+    return None
+
+
+def _check_counts(cfg: LoopConfig, where: str) -> None:
     if cfg.workers < 1:
         raise DataError(f"{where}: workers = {cfg.workers}: give at least 1 (parallel simulations)")
     if cfg.verify_runs < 0:
@@ -232,14 +272,25 @@ def run_loop_cli(args) -> int:
     if cfg.null_replicates < 20:
         raise DataError(f"--null-replicates {cfg.null_replicates}: give at least 20 (the gate is the "
                         f"95 % point of their distribution)")
-    if summary is not None:
-        rep = lp.run_summary_loop(cfg, summary)
-        rep = rp.write_summary_outputs(rep, cfg, out)
-        named = rep["effect"] or "none"
-        print(f"effect added: {named}; candidates that explain the statistics: "
-              f"{', '.join(rep['explaining_candidates']) or 'none'}")
-        print(f"wrote {', '.join(str(out / f) for f in rep['files'])}")
-        return 0
+
+
+def _run_summary_loop(cfg: LoopConfig, summary, out: Path) -> int:
+    from tdem.loop import loop as lp
+    from tdem.loop import report as rp
+
+    rep = rp.write_summary_outputs(lp.run_summary_loop(cfg, summary), cfg, out)
+    named = rep["effect"] or "none"
+    print(f"effect added: {named}; candidates that explain the statistics: "
+          f"{', '.join(rep['explaining_candidates']) or 'none'}")
+    print(f"wrote {', '.join(str(out / f) for f in rep['files'])}")
+    return 0
+
+
+def _read_specimens(args, conf: dict):
+    """The measured curves, from first contact at one trigger force for all, and that force."""
+    from tdem.measure import measured as m
+
+    files = list(args.measured or [])
     trigger = parse_trigger(args.trigger or conf.get("trigger"))
     if trigger is None:
         # one trigger for every curve: 2 % of the mean peak of the records as read
@@ -251,9 +302,15 @@ def run_loop_cli(args) -> int:
     geometry_file = args.geometry or conf.get("geometry")
     if geometry_file:
         specimens = m.apply_geometry(specimens, m.read_geometry(geometry_file))
-    cfg.trigger_N = trigger
-    res = lp.run_loop(cfg, specimens)
-    rep = rp.write_outputs(res, cfg, out)
+    return specimens, trigger
+
+
+def _run_curve_loop(args, conf: dict, cfg: LoopConfig, out: Path) -> int:
+    from tdem.loop import loop as lp
+    from tdem.loop import report as rp
+
+    specimens, cfg.trigger_N = _read_specimens(args, conf)
+    rep = rp.write_outputs(lp.run_loop(cfg, specimens), cfg, out)
     print(f"effect added: {rep['effect'] or 'none (' + (rep.get('withheld') or 'no candidate beats the null') + ')'}")
     for k, p in rep["parameters"].items():
         b = p.get("bootstrap") or {}

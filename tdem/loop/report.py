@@ -172,34 +172,47 @@ def _err_rows(label, e):
 
 
 def markdown(rep: dict) -> str:
-    L = ["# tdem loop report", "", f"Scene: `{rep['scene']}`"
-         + (f" with `{' '.join(rep['base_overrides'])}`" if rep["base_overrides"] else ""), "",
-         f"Specimens used for fitting: {', '.join(rep['specimens']['fit'])}; held out: "
-         f"{', '.join(rep['specimens']['holdout']) or 'none'}.", ""]
-    L += [f"Displacement of every curve, measured and simulated, counts from first contact: the "
-          f"trigger force {rep['trigger_force_N']:.4g} N (2 % of the mean measured peak unless given).", ""]
-    if rep["effect"]:
-        L += [f"## Result: add **{rep['effect']}**", "",
-              f"Residual signature it explains: {rep['effect_signature']}.", "",
-              "| parameter | value | sd (curvature) | sd (bootstrap) | 95 % interval | unit |",
-              "| --- | --- | --- | --- | --- | --- |"]
-        for k, p in rep["parameters"].items():
-            b = p.get("bootstrap") or {}
-            iv = b.get("interval")
-            L.append(f"| {k} | {p['value']:.4g} | {_f(p['sd'])} | {_f(b.get('sd'))} | "
-                     f"{'-' if not iv else f'{iv[0]:.4g} - {iv[1]:.4g}'} | {p['unit']} |")
-        if rep.get("comparable_candidates"):
-            L += ["", "Within 2 AIC units (comparable support; the cross-validated chi2 decided): "
-                  + ", ".join(rep["comparable_candidates"]) + "."]
-        L += ["", "Base parameters refitted with it: "
-              + ", ".join(f"{k} = {v:.4g}" for k, v in rep["refit_base_parameters"].items()), ""]
-    elif rep.get("withheld"):
-        L += ["## Result: no effect added", "", f"Not added: {rep['withheld']}.", ""]
-    else:
-        L += ["## Result: no effect added", "",
-              "No candidate improved the fit by more than the null allows (the improvement must beat "
-              "the best improvement any candidate finds on replicates of the fitted base model, with "
-              "lower AIC and lower cross-validated (or held-out) chi2), so the model stays as fitted.", ""]
+    """report.md of the loop on curves, section by section."""
+    sections = (_md_head, _md_result, _md_leftover, _md_null_gate, _md_base_fit, _md_residual,
+                _md_candidates, _md_errors, _md_cost)
+    return "\n".join(line for section in sections for line in section(rep))
+
+
+def _md_head(rep: dict) -> List[str]:
+    return ["# tdem loop report", "", f"Scene: `{rep['scene']}`"
+            + (f" with `{' '.join(rep['base_overrides'])}`" if rep["base_overrides"] else ""), "",
+            f"Specimens used for fitting: {', '.join(rep['specimens']['fit'])}; held out: "
+            f"{', '.join(rep['specimens']['holdout']) or 'none'}.", "",
+            f"Displacement of every curve, measured and simulated, counts from first contact: the "
+            f"trigger force {rep['trigger_force_N']:.4g} N (2 % of the mean measured peak unless given).", ""]
+
+
+def _md_result(rep: dict) -> List[str]:
+    if rep.get("withheld") and not rep["effect"]:
+        return ["## Result: no effect added", "", f"Not added: {rep['withheld']}.", ""]
+    if not rep["effect"]:
+        return ["## Result: no effect added", "",
+                "No candidate improved the fit by more than the null allows (the improvement must beat "
+                "the best improvement any candidate finds on replicates of the fitted base model, with "
+                "lower AIC and lower cross-validated (or held-out) chi2), so the model stays as fitted.", ""]
+    L = [f"## Result: add **{rep['effect']}**", "",
+         f"Residual signature it explains: {rep['effect_signature']}.", "",
+         "| parameter | value | sd (curvature) | sd (bootstrap) | 95 % interval | unit |",
+         "| --- | --- | --- | --- | --- | --- |"]
+    for k, p in rep["parameters"].items():
+        b = p.get("bootstrap") or {}
+        iv = b.get("interval")
+        L.append(f"| {k} | {p['value']:.4g} | {_f(p['sd'])} | {_f(b.get('sd'))} | "
+                 f"{'-' if not iv else f'{iv[0]:.4g} - {iv[1]:.4g}'} | {p['unit']} |")
+    if rep.get("comparable_candidates"):
+        L += ["", "Within 2 AIC units (comparable support; the cross-validated chi2 decided): "
+              + ", ".join(rep["comparable_candidates"]) + "."]
+    return L + ["", "Base parameters refitted with it: "
+                + ", ".join(f"{k} = {v:.4g}" for k, v in rep["refit_base_parameters"].items()), ""]
+
+
+def _md_leftover(rep: dict) -> List[str]:
+    L = []
     lo = rep.get("leftover") or {}
     if lo:
         L += [f"Residual {'after the effect' if rep['effect'] else 'of the base model'}: chi2 = "
@@ -216,45 +229,63 @@ def markdown(rep: dict) -> str:
               + (f"; with {rep['effect']} it comes inside (the effect explains what pinned it)."
                  if rep["effect"] else "; widen the range (--free KEY=LO:HI) and run again before "
                  "reading any effect."), ""]
+    return L
+
+
+def _md_null_gate(rep: dict) -> List[str]:
     ng = rep.get("null_gate")
-    if ng:
-        L += [f"Null gate: {ng['replicates']} parametric-bootstrap replicates of the fitted base model "
-              f"(specimen scatter over {ng['fit_specimens']} specimens and the model mean's error over "
-              f"{ng['centre_seeds']} centre packings); chi2 gain needed: {ng['threshold_delta_chi2']:.2f}. "
-              f"The model mean's error is {ng['model_mean_error_over_data_mean_error']:.2f} x the data "
-              f"mean's" + ("" if ng["centre_seeds"] >= ng["fit_specimens"] else
-                          f" (at least {ng['fit_specimens']} --seeds make it smaller)") + ".", ""]
-    L += ["## Base fit", "", f"chi2 = {rep['base']['chi2']:.2f} on {rep['n_bins']} bins, AIC = "
-          f"{rep['base']['aic']:.2f}, held-out chi2 = {_f(rep['base']['holdout_chi2'], '.2f')}, "
-          f"cross-validated chi2 = {_f(rep['base'].get('cv_chi2'), '.2f')}"
-          f" ({'within' if rep['base'].get('adequate') else 'beyond'} the 1 % point of chi2 with "
-          f"{rep['n_bins']} - k degrees of freedom)", "",
-          "| parameter | fitted | sd | bounds | scene value |", "| --- | --- | --- | --- | --- |"]
+    if not ng:
+        return []
+    return [f"Null gate: {ng['replicates']} parametric-bootstrap replicates of the fitted base model "
+            f"(specimen scatter over {ng['fit_specimens']} specimens and the model mean's error over "
+            f"{ng['centre_seeds']} centre packings); chi2 gain needed: {ng['threshold_delta_chi2']:.2f}. "
+            f"The model mean's error is {ng['model_mean_error_over_data_mean_error']:.2f} x the data "
+            f"mean's" + ("" if ng["centre_seeds"] >= ng["fit_specimens"] else
+                        f" (at least {ng['fit_specimens']} --seeds make it smaller)") + ".", ""]
+
+
+def _md_base_fit(rep: dict) -> List[str]:
+    L = ["## Base fit", "", f"chi2 = {rep['base']['chi2']:.2f} on {rep['n_bins']} bins, AIC = "
+         f"{rep['base']['aic']:.2f}, held-out chi2 = {_f(rep['base']['holdout_chi2'], '.2f')}, "
+         f"cross-validated chi2 = {_f(rep['base'].get('cv_chi2'), '.2f')}"
+         f" ({'within' if rep['base'].get('adequate') else 'beyond'} the 1 % point of chi2 with "
+         f"{rep['n_bins']} - k degrees of freedom)", "",
+         "| parameter | fitted | sd | bounds | scene value |", "| --- | --- | --- | --- | --- |"]
     for k, p in rep["base"]["parameters"].items():
         L.append(f"| {k} | {p['value']:.4g} | {_f(p['sd'])} | {p['bounds'][0]:.4g} - {p['bounds'][1]:.4g} "
                  f"| {p['scene_value']:.4g} |")
-    L += ["", "## Residual of the base fit (measured - simulated, fit set)", "",
-          "| quantity | measured | simulated | residual | 1-sd uncertainty |", "| --- | --- | --- | --- | --- |"]
+    return L
+
+
+def _md_residual(rep: dict) -> List[str]:
+    L = ["", "## Residual of the base fit (measured - simulated, fit set)", "",
+         "| quantity | measured | simulated | residual | 1-sd uncertainty |", "| --- | --- | --- | --- | --- |"]
     for q, r in rep["residual"]["scalars_fit"].items():
         if r is None:
             L.append(f"| {q} | - | - | - | - |")
         else:
             L.append(f"| {q} | {r['measured']:.4g} | {r['simulated']:.4g} | {r['residual']:+.4g} | "
                      f"{r['uncertainty']:.3g} |")
-    L += ["", "Uncertainty: specimen sd / sqrt(n) and packing-seed sd / sqrt(n_seeds) in quadrature.", "",
-          "## Candidates", "",
-          "| effect | kind | k | chi2 | chi2 gain | dAIC | null p | held-out chi2 | cross-validated chi2 | parameters | verdict |",
-          "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    return L + ["", "Uncertainty: specimen sd / sqrt(n) and packing-seed sd / sqrt(n_seeds) in quadrature.", ""]
+
+
+def _md_candidates(rep: dict) -> List[str]:
+    L = ["## Candidates", "",
+         "| effect | kind | k | chi2 | chi2 gain | dAIC | null p | held-out chi2 | cross-validated chi2 | parameters | verdict |",
+         "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for c in sorted(rep["candidates"], key=lambda c: c["aic"]):
         ps = ", ".join(f"{k} = {p['value']:.4g} +- {_f(p['sd'], '.2g')} {p['unit']}" for k, p in c["parameters"].items())
         L.append(f"| {c['name']} | {c['kind']} | {c['n_params']} | {c['chi2']:.2f} | {c['delta_chi2']:+.2f} "
                  f"| {c['delta_aic']:+.2f} | {_f(c.get('null_p_value'), '.2g')} | {_f(c['holdout_chi2'], '.2f')} "
                  f"| {_f(c.get('cv_chi2'), '.2f')} | {ps} | {c['verdict']} |")
-    L += ["", f"Significance level {rep['alpha']} on the null of the best improvement over "
-          f"{len(rep['candidates'])} candidates (no further correction needed).", "",
-          "## Errors before and after", "",
-          "| model, specimens | rupture force error (mean abs) | deformation at rupture error (mean abs) "
-          "| curve NRMSE | n |", "| --- | --- | --- | --- | --- |"]
+    return L + ["", f"Significance level {rep['alpha']} on the null of the best improvement over "
+                f"{len(rep['candidates'])} candidates (no further correction needed).", ""]
+
+
+def _md_errors(rep: dict) -> List[str]:
+    L = ["## Errors before and after", "",
+         "| model, specimens | rupture force error (mean abs) | deformation at rupture error (mean abs) "
+         "| curve NRMSE | n |", "| --- | --- | --- | --- | --- |"]
     for when in ("error_before", "error_after"):
         e = rep.get(when)
         if e:
@@ -267,22 +298,26 @@ def markdown(rep: dict) -> str:
               "| --- | --- | --- | --- | --- |"]
         for label, v in rep["verified"].items():
             L += _err_rows(f"{label} (simulated), fit", v["fit"]) + _err_rows(f"{label} (simulated), held out", v["holdout"])
+    return L
+
+
+def _md_cost(rep: dict) -> List[str]:
     t = rep["timing"]
-    L += ["", "## Cost", "", f"{t['simulations']} surrogate design runs ({t['simulations_run']} simulated now, "
-          f"the rest from the cache), simulation wall time {t['simulation_wall_s']:.0f} s, total "
-          f"{_f(t['total_wall_s'], '.0f', 's')}.", "",
-          "Plots: curves_before.png, curves_after.png, residual.png.", ""]
-    return "\n".join(L)
+    return ["", "## Cost", "", f"{t['simulations']} surrogate design runs ({t['simulations_run']} simulated now, "
+            f"the rest from the cache), simulation wall time {t['simulation_wall_s']:.0f} s, total "
+            f"{_f(t['total_wall_s'], '.0f', 's')}.", "",
+            "Plots: curves_before.png, curves_after.png, residual.png.", ""]
 
 
 def write_outputs(res, cfg, out_dir) -> dict:
-    from tdem.loop.loop import scene_overrides_for
+    from tdem.loop import catalogue as cat
+    from tdem.loop.free import scene_overrides_for
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rep = res.report
-    base = [__import__("tdem.loop.catalogue", fromlist=["FreeParam"]).FreeParam(
-        k, p["unit"], p["bounds"][0], p["bounds"][1], p["scene_value"]) for k, p in rep["base"]["parameters"].items()]
+    base = [cat.FreeParam(k, p["unit"], p["bounds"][0], p["bounds"][1], p["scene_value"])
+            for k, p in rep["base"]["parameters"].items()]
     fitted = list(cfg.base_overrides) + scene_overrides_for(base, res.base_fit.values, None)
     write_scene(cfg.scene_path, fitted, out / "fitted_scene.toml",
                 ["tdem loop: the base scene with its free parameters fitted (no effect added)"])

@@ -22,16 +22,15 @@ from typing import Sequence, Tuple
 import numpy as np
 
 from tdem.loop import effects as fx
-from tdem.measure.measured import Specimen
+from tdem.loop.curves import recorded
 from tdem.measure.curve import resample
+from tdem.measure.measured import Specimen
 
 
 def make_specimen(name: str, displacement_mm, force_N, rng: np.random.Generator,
                   model_diameter_mm: float, diameter_sd_mm: float = 0.0,
                   chain: Sequence[Tuple[fx.Effect, dict]] = (), noise_sd_N: float = 0.0,
                   step_mm: float = 0.01) -> Specimen:
-    from tdem.loop.loop import recorded
-
     d = np.asarray(displacement_mm, float)
     f = np.asarray(force_N, float)
     if d.min() > 0:

@@ -1,0 +1,259 @@
+"""The model the loop fits and how it fits it: surrogate prediction, chi^2 objective, fits.
+
+:class:`Model` predicts a curve from base parameters, specimen effects and a
+measuring chain; :class:`Objective` standardises the binned residual of the
+fitting set's mean curve (see :mod:`tdem.loop.loop` for the statistics);
+:func:`fit_model` fits by least squares on curves, :func:`grid_search_fit`
+on summary statistics.
+"""
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass, field
+from typing import Dict, List, Mapping, Optional, Sequence, Tuple
+
+import numpy as np
+from scipy import optimize, stats
+
+from tdem.loop import catalogue as cat
+from tdem.loop.curves import CurveSet, bin_means, recorded, zeroed_coarse
+from tdem.loop.effects import apply_chain
+from tdem.loop.surrogate import CurveSurrogate, curve_on_grid
+
+AIC_TIE = 2.0   # AIC units within which candidates count as equally supported
+
+
+@dataclass
+class Model:
+    """Surrogate prediction with base parameters, specimen effects and a measuring chain."""
+
+    surrogate: CurveSurrogate
+    base: List[cat.FreeParam]
+    candidate: Optional[cat.Candidate] = None
+    trigger_N: Optional[float] = None     # zero the model's curves at first contact, as the data's
+
+    @property
+    def candidates(self) -> Tuple[cat.Candidate, ...]:
+        """The effects added (none, one, or a best effect and a second one)."""
+        c = self.candidate
+        return () if c is None else tuple(c) if isinstance(c, (tuple, list)) else (c,)
+
+    @property
+    def params(self) -> List[cat.FreeParam]:
+        return list(self.base) + [p for c in self.candidates for p in c.params]
+
+    def _chain(self, values: Mapping[str, float]):
+        chain = []
+        for c in self.candidates:
+            if c.kind == cat.KIND_CHAIN:
+                chain += c.chain({p.name: values[p.name] for p in c.params})
+        return chain
+
+    def _specimen_values(self, values: Mapping[str, float]) -> Dict[str, float]:
+        spec = {p.name: values[p.name] for p in self.base}
+        for c in self.candidates:
+            if c.kind == cat.KIND_SPECIMEN:
+                spec.update({p.name: values[p.name] for p in c.params})
+        return spec
+
+    def _mapped(self, f: np.ndarray, chain) -> Tuple[np.ndarray, np.ndarray]:
+        grid = self.surrogate.grid_mm
+        if not chain and self.trigger_N is None:
+            return grid, f
+        d, f2 = recorded(*apply_chain(grid, f, chain)) if chain else (grid, f)
+        if self.trigger_N is not None:
+            d, f2 = zeroed_coarse(d, f2, self.trigger_N)
+        keep = d <= grid[-1] + 1e-9
+        return d[keep], f2[keep]
+
+    def predict_samples(self, values: Mapping[str, float]) -> Tuple[np.ndarray, np.ndarray]:
+        """The mean model curve as (displacement mm, force N) samples within the grid's range:
+        the grid, or with a measuring-chain candidate the grid samples mapped through the chain."""
+        return self._mapped(self.surrogate.predict(self._specimen_values(values)), self._chain(values))
+
+    def predict_runs(self, values: Mapping[str, float]) -> List[Tuple[np.ndarray, np.ndarray]]:
+        """One model curve per packing seed, as samples (see :meth:`predict_samples`).
+
+        The model's scalars (rupture force and deformation, ...) are the
+        means of these curves' scalars, as the measured ones are the means
+        of the specimens' scalars: a mean curve smears the seeds' peaks, and
+        whether it shows the rupture fall, and where, can jump with a small change
+        of a parameter. The chain maps the samples themselves: interpolating
+        them back onto the grid would cut a peak between two grid points.
+        """
+        chain = self._chain(values)
+        return [self._mapped(f, chain) for f in self.surrogate.predict_runs(self._specimen_values(values))]
+
+    def predict(self, values: Mapping[str, float]) -> np.ndarray:
+        """Force of the mean model curve on the grid (what the fit compares)."""
+        d, f = self.predict_samples(values)
+        if d is self.surrogate.grid_mm:
+            return f
+        # samples in increasing displacement (grid, recorded chain, zeroed): interpolate
+        # directly, as curve_on_grid would, without its sort (this runs for every residual)
+        if d.size and d[0] > 0:
+            d, f = np.concatenate([[0.0], d]), np.concatenate([[0.0], f])
+        if d.size < 2 or np.any(np.diff(d) < 0):
+            return curve_on_grid(d, f, self.surrogate.grid_mm)
+        return np.interp(self.surrogate.grid_mm, d, f, left=np.nan, right=np.nan)
+
+
+@dataclass
+class Fit:
+    values: Dict[str, float]
+    sd: Dict[str, float]
+    chi2: float
+    n_params: int
+    curve: np.ndarray                  # predicted force on the grid
+    holdout_chi2: Optional[float] = None
+    runs: Optional[List[Tuple[np.ndarray, np.ndarray]]] = None   # per-seed model curves (scalars)
+    at_bound: List[str] = field(default_factory=list)            # parameters fitted to a bound
+
+
+class Objective:
+    def __init__(self, data: CurveSet, fit_idx, hold_idx, surrogate: CurveSurrogate, n_bins: int,
+                 centre_runs: Optional[np.ndarray] = None):
+        self.n_bins = n_bins
+        y = bin_means(data.on_grid, n_bins)
+        # the centre seeds as the data are compared: zeroed at first contact where the loop does
+        c = bin_means(surrogate.centre_runs if centre_runs is None else centre_runs, n_bins)
+        self.deviations = np.concatenate([y - y.mean(0), c - c.mean(0)])   # for the null bootstrap
+        self.dof = max(1, y.shape[0] - 1 + c.shape[0] - 1)
+        n_spec, n_seed = y.shape[0], c.shape[0]
+        ss = ((y - y.mean(0)) ** 2).sum(0) + ((c - c.mean(0)) ** 2).sum(0)
+        dof = max(1, n_spec - 1 + n_seed - 1)
+        s2 = ss / dof
+        s2 = np.convolve(np.pad(s2, 1, mode="edge"), np.ones(3) / 3, mode="valid")
+        floor = (0.02 * float(np.nanmax(y.mean(0)))) ** 2
+        self.s2 = np.maximum(s2, floor)
+        self.n_seed = n_seed
+        self.fit_idx, self.hold_idx = list(fit_idx), list(hold_idx)
+        self.y_fit = y[self.fit_idx].mean(0)
+        self.sig_fit = np.sqrt(self.s2 * (1.0 / len(self.fit_idx) + 1.0 / n_seed))
+        if self.hold_idx:
+            self.y_hold = y[self.hold_idx].mean(0)
+            self.sig_hold = np.sqrt(self.s2 * (1.0 / len(self.hold_idx) + 1.0 / n_seed))
+
+    def residual(self, curve, holdout=False) -> np.ndarray:
+        b = bin_means(curve[None, :], self.n_bins)[0]
+        if holdout:
+            r = (b - self.y_hold) / self.sig_hold
+        else:
+            r = (b - self.y_fit) / self.sig_fit
+        return np.where(np.isfinite(r), r, 10.0)
+
+
+def with_fit_mean(obj: Objective, y_fit: np.ndarray) -> Objective:
+    """A copy of ``obj`` that compares with another fit-set mean (bootstrap replicates)."""
+    import copy
+
+    o = copy.copy(obj)
+    o.y_fit = np.asarray(y_fit, float)
+    return o
+
+
+def fit_model(model: Model, obj: Objective, starts: Optional[Sequence[Mapping[str, float]]] = None,
+              light: bool = False) -> Fit:
+    """Least-squares fit of ``model``'s parameters; ``starts`` (values) replace the default
+    start grid (bootstrap refits start from the observed solution); ``light`` skips the
+    held-out score and the per-seed curves."""
+    params = model.params
+    lo = np.array([p.lower for p in params])
+    hi = np.array([p.upper for p in params])
+    span = np.where(hi > lo, hi - lo, 1.0)
+
+    def values(u):
+        return {p.name: float(lo[i] + u[i] * span[i]) for i, p in enumerate(params)}
+
+    def res(u):
+        return obj.residual(model.predict(values(u)))
+
+    k = len(params)
+    if starts is not None:
+        starts = [tuple(float(np.clip((st[p.name] - lo[i]) / span[i], 0, 1)) for i, p in enumerate(params))
+                  for st in starts] or [()]
+    else:
+        starts = list(itertools.product(*([(0.15, 0.5, 0.85)] * k)))[:27] if k else [()]
+        # the "absent" value of a candidate is a natural start too
+        ref = tuple(float(np.clip((p.reference - lo[i]) / span[i], 0, 1)) for i, p in enumerate(params))
+        starts.append(ref)
+    best = None
+    for s in starts:
+        if k == 0:
+            break
+        r = optimize.least_squares(res, np.array(s, float), bounds=(0.0, 1.0), diff_step=1e-3,
+                                   x_scale=1.0, max_nfev=60 if light else 200)
+        if best is None or r.cost < best.cost:
+            best = r
+    u = best.x if k else np.zeros(0)
+    rvec = res(u)
+    chi2 = float(np.sum(rvec ** 2))
+    sd = {}
+    if k:
+        J = best.jac
+        dof = max(1, obj.n_bins - k)
+        try:
+            cov = np.linalg.pinv(J.T @ J) * max(1.0, chi2 / dof)
+            for i, p in enumerate(params):
+                at_bound = best.active_mask[i] != 0 or u[i] <= 1e-6 or u[i] >= 1 - 1e-6
+                # at a bound the local curvature says nothing about the uncertainty
+                sd[p.name] = None if at_bound else float(np.sqrt(max(cov[i, i], 0.0)) * span[i])
+        except np.linalg.LinAlgError:
+            sd = {p.name: None for p in params}
+    vals = values(u)
+    curve = model.predict(vals)
+    if light:
+        return Fit(vals, sd, chi2, k, curve)
+    hold = float(np.sum(obj.residual(curve, holdout=True) ** 2)) if obj.hold_idx else None
+    fit = Fit(vals, sd, chi2, k, curve, hold, model.predict_runs(vals))
+    fit.at_bound = [p.name for i, p in enumerate(params) if u[i] <= 1e-3 or u[i] >= 1 - 1e-3]
+    return fit
+
+
+def cv_chi2(model: Model, data: CurveSet, sur: CurveSurrogate, n_bins: int, idx: Sequence[int],
+            centre_runs: Optional[np.ndarray] = None) -> float:
+    """Leave-one-out chi^2: fit on all of ``idx`` but one, score the one left out, sum over all.
+
+    One held-out specimen is a noisy judge of an effect that is small
+    against the packing scatter: a packing whose own reaction to the effect
+    differs from the mean reaction (where its first bonds fail, whether it
+    recovers) makes the true effect look worse on it than no effect. Every
+    specimen held out once averages that away.
+    """
+    total = 0.0
+    for i in idx:
+        obj = Objective(data, [j for j in idx if j != i], [i], sur, n_bins, centre_runs)
+        total += fit_model(model, obj).holdout_chi2
+    return float(total)
+
+
+def grid_search_fit(model: Model, resid, n_per_dim: int = 17) -> Tuple[Dict[str, float], float]:
+    """Global grid search then Nelder-Mead: the rupture point of a surrogate curve jumps
+    between samples, so gradient steps are unreliable on summary statistics."""
+    params = model.params
+    lo = np.array([p.lower for p in params])
+    hi = np.array([p.upper for p in params])
+
+    def vals(u):
+        u = np.clip(u, 0, 1)
+        return {p.name: float(lo[i] + u[i] * (hi[i] - lo[i])) for i, p in enumerate(params)}
+
+    def cost(u):
+        return float(np.sum(resid(model.predict_runs(vals(u))) ** 2))
+
+    axes = [np.linspace(0, 1, n_per_dim)] * len(params)
+    best_u, best_c = None, math.inf
+    for u in itertools.product(*axes):
+        c = cost(np.array(u))
+        if c < best_c:
+            best_u, best_c = np.array(u), c
+    r = optimize.minimize(cost, best_u, method="Nelder-Mead",
+                          options={"xatol": 1e-3, "fatol": 1e-6, "maxiter": 400})
+    u = np.clip(r.x, 0, 1) if r.fun < best_c else best_u
+    return vals(u), min(best_c, float(r.fun))
+
+
+def adequate(chi2: float, n_data: int, n_params: int, level: float = 0.01) -> bool:
+    """chi^2 within its upper 1 % point (at least one degree of freedom)."""
+    return bool(chi2 <= stats.chi2.ppf(1.0 - level, max(1, n_data - n_params)))

@@ -1,0 +1,285 @@
+"""The null, by simulation: the gate a candidate must pass and the parameters' intervals.
+
+Replicates of the fitted model (parametric bootstrap, :func:`replicate_means`)
+calibrate the chi^2 improvement a candidate must beat, test whether a
+residual is structured, and give each fitted parameter its interval.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Dict, List, Mapping, Optional, Sequence, Tuple
+
+import numpy as np
+from scipy import stats
+
+from tdem.loop import catalogue as cat
+from tdem.loop.curves import bin_means
+from tdem.loop.fit import AIC_TIE, Fit, Model, Objective, adequate, cv_chi2, fit_model, with_fit_mean
+
+if TYPE_CHECKING:
+    from tdem.loop.loop import BaseStage, Design
+
+NOT_EXPLAINED = "no catalogue effect explains the residual"
+WITHIN_NULL = "the residual is within its null"
+
+
+def replicate_means(obj: Objective, curve: np.ndarray, n_rep: int, rng: np.random.Generator) -> np.ndarray:
+    """Fit-set means the loop would see if ``curve`` were the truth (parametric bootstrap).
+
+    A replicate's fit-set mean differs from the model's surrogate mean by the
+    specimens' scatter over n_fit specimens *and* the error of the model's
+    own mean over n_seed centre packings: both share the scatter between
+    nominally equal stalks, estimated from the pooled deviations of the
+    specimens about their mean and of the centre seeds about theirs. A
+    replicate is ``curve`` (in bins) plus sqrt(1/n_fit + 1/n_seed) x a
+    Gaussian draw with the pooled covariance (random combinations of the
+    pooled deviation vectors), so it keeps the deviations' correlation
+    along the curve. The model-mean term is why the gate sees an error that
+    every leave-one-out fold shares.
+    """
+    b = bin_means(np.asarray(curve, float)[None, :], obj.n_bins)[0]
+    dev = np.nan_to_num(obj.deviations)
+    scale = math.sqrt(1.0 / len(obj.fit_idx) + 1.0 / obj.n_seed) / math.sqrt(obj.dof)
+    z = rng.standard_normal((n_rep, dev.shape[0]))
+    return b[None, :] + scale * (z @ dev)
+
+
+def null_improvements(obj: Objective, truth: Model, truth_fit: Fit, alternatives: Sequence[Model],
+                      n_rep: int, rng: np.random.Generator) -> Tuple[np.ndarray, np.ndarray]:
+    """Under ``truth`` (fitted as ``truth_fit``): its refitted chi2 and each alternative's
+    chi2 improvement over it, for ``n_rep`` replicates: arrays (n_rep,), (n_rep, n_alt)."""
+    ys = replicate_means(obj, truth_fit.curve, n_rep, rng)
+    chi_t = np.empty(n_rep)
+    gains = np.empty((n_rep, len(alternatives)))
+    for r in range(n_rep):
+        o = with_fit_mean(obj, ys[r])
+        ft = fit_model(truth, o, starts=[truth_fit.values], light=True)
+        chi_t[r] = ft.chi2
+        for j, alt in enumerate(alternatives):
+            absent = {p.name: p.reference for c in alt.candidates for p in c.params
+                      if p.name not in ft.values}
+            fa = fit_model(alt, o, starts=[{**ft.values, **absent}], light=True)
+            gains[r, j] = ft.chi2 - fa.chi2
+    return chi_t, gains
+
+
+def bootstrap_parameters(obj: Objective, model: Model, fit: Fit, n_rep: int, rng: np.random.Generator,
+                         level: float = 0.95) -> Dict[str, dict]:
+    """Sd and basic-bootstrap interval of each fitted parameter, replicates under ``fit``.
+
+    The curvature sd of a least-squares fit sees only the specimens'
+    scatter in the bins it fits; the replicates carry the model-mean error
+    and the correlation along the curve too. Interval: [2 x est - q_hi,
+    2 x est - q_lo] of the refitted values (corrects a bias the replicates
+    show), clipped to the bounds.
+    """
+    ys = replicate_means(obj, fit.curve, n_rep, rng)
+    vals = {p.name: [] for p in model.params}
+    for r in range(n_rep):
+        f = fit_model(model, with_fit_mean(obj, ys[r]), starts=[fit.values], light=True)
+        for k, v in f.values.items():
+            vals[k].append(v)
+    out = {}
+    a = 0.5 * (1.0 - level)
+    for p in model.params:
+        v = np.array(vals[p.name])
+        est = fit.values[p.name]
+        lo, hi = np.quantile(v, [a, 1.0 - a])
+        out[p.name] = {"sd": float(v.std(ddof=1)), "bias": float(v.mean() - est),
+                       "interval": [float(max(p.lower, 2 * est - hi)), float(min(p.upper, 2 * est - lo))],
+                       "level": level, "replicates": int(n_rep)}
+    return out
+
+
+def _p_value(null: np.ndarray, observed: float) -> float:
+    """Share of the null at or above ``observed``, counting the observation itself."""
+    return float((1 + np.sum(null >= observed)) / (1 + null.size))
+
+
+# --------------------------------------------------------------------------- the gate
+
+@dataclass
+class NullGate:
+    """Stage 5's output: the improvement a candidate must beat, from replicates of the base fit."""
+
+    threshold: float            # the (1 - alpha) point of the best improvement on the null
+    null_max: np.ndarray        # per replicate, the largest improvement any candidate finds
+    p_structured: float         # is the base fit's residual structured against its own null?
+
+
+def null_gate(obj: Objective, base_model: Model, base_fit: Fit, alternatives: Sequence[Model],
+              n_rep: int, alpha: float, rng: np.random.Generator, log) -> NullGate:
+    """The gate, calibrated on the null: the best candidate's chi2 improvement against the
+    largest improvement any candidate finds on replicates of the fitted base model (with the
+    model mean's own error in them). This counts every candidate tried (no Bonferroni) and
+    the error that all folds share."""
+    null_chi, null_gains = null_improvements(obj, base_model, base_fit, alternatives, n_rep, rng)
+    null_max = null_gains.max(axis=1) if alternatives else np.zeros(n_rep)
+    threshold = float(np.quantile(null_max, 1.0 - alpha)) if alternatives else math.inf
+    p_structured = _p_value(null_chi, base_fit.chi2)
+    log(f"null gate: {n_rep} replicates of the fitted base model; a candidate must improve "
+        f"chi2 by more than {threshold:.2f} (the {100 * (1 - alpha):.0f} % point of the best "
+        f"improvement on the null); base residual structure p = {p_structured:.3g}")
+    return NullGate(threshold, null_max, p_structured)
+
+
+class CandidateJudge:
+    """Stage 6: each candidate's score against the base fit and the null gate.
+
+    The leave-one-out chi^2 of the base model is computed once, the first
+    time a candidate passes the other tests (each costs n fits), and kept in
+    :attr:`cv_base` for the report.
+    """
+
+    def __init__(self, cfg, data, surrogate, base: "BaseStage", null: NullGate):
+        self.cfg, self.data, self.surrogate, self.base, self.null = cfg, data, surrogate, base, null
+        self.every = list(range(len(data.names)))
+        self.use_cv = cfg.cross_validate and len(self.every) >= 3
+        self.cv_base: Optional[float] = None
+
+    def _cv(self, model: Model) -> float:
+        return cv_chi2(model, self.data, self.surrogate, self.cfg.n_bins, self.every, self.base.centre_runs)
+
+    def _holdout(self, model: Model, fit: Fit, passes: bool):
+        """Whether the held-out judge prefers the candidate, why not, and its cross-validated chi2."""
+        if not self.use_cv:
+            base_fit = self.base.fit
+            ok = fit.holdout_chi2 is None or fit.holdout_chi2 < base_fit.holdout_chi2
+            return ok, "held-out chi2 not lower", None
+        cv = None
+        if passes:   # only where the other tests pass: each costs n fits
+            if self.cv_base is None:
+                self.cv_base = self._cv(self.base.model)
+            cv = self._cv(model)
+        return cv is not None and cv < self.cv_base, "cross-validated chi2 not lower", cv
+
+    def score(self, c: cat.Candidate, model: Model, fit: Fit, log) -> dict:
+        """The candidate's row of the report: its fit, its tests and the verdict."""
+        base_fit, k_base, k = self.base.fit, len(self.base.model.base), len(c.params)
+        gain = base_fit.chi2 - fit.chi2
+        p = float(stats.chi2.sf(max(gain, 0.0), k))
+        p_null = _p_value(self.null.null_max, gain)
+        aic = fit.chi2 + 2 * (k_base + k)
+        passes = gain > self.null.threshold and aic < self.base.aic
+        hold_ok, hold_why, cv = self._holdout(model, fit, passes)
+        sig = passes and hold_ok
+        why = ("significant" if sig else
+               "improvement within the null" if gain <= self.null.threshold else
+               "AIC not lower" if aic >= self.base.aic else hold_why)
+        log(f"  {c.name:<20} chi2 {fit.chi2:8.2f}  gain {gain:+8.2f}  null p {p_null:.2g}"
+            + ("" if fit.holdout_chi2 is None else f"  held-out chi2 {fit.holdout_chi2:.2f}")
+            + ("" if cv is None else f"  cross-validated chi2 {cv:.2f} (base {self.cv_base:.2f})")
+            + f"  {why}")
+        return {
+            "name": c.name, "kind": c.kind, "n_params": k,
+            "parameters": {q.name: {"value": fit.values[q.name], "sd": fit.sd.get(q.name),
+                                    "unit": q.unit, "absent_at": q.reference,
+                                    "bounds": [q.lower, q.upper]} for q in c.params},
+            "base_parameters": {q.name: fit.values[q.name] for q in self.base.model.base},
+            "chi2": fit.chi2, "delta_chi2": gain, "aic": aic, "delta_aic": self.base.aic - aic,
+            "lr_p_value": p, "null_p_value": p_null, "holdout_chi2": fit.holdout_chi2, "cv_chi2": cv,
+            "at_bound": list(fit.at_bound),
+            "significant": bool(sig), "verdict": why,
+            "adequate": adequate(fit.chi2, self.cfg.n_bins, k_base + k)}
+
+
+@dataclass
+class Choice:
+    """Stage 7's output: the effect added (or None), those as well supported, and why one was held back."""
+
+    winner: Optional[cat.Candidate]
+    tied: List[str]
+    withheld: Optional[str]
+
+
+def choose_winner(results: Sequence[dict], cands: Sequence[cat.Candidate], fits: Mapping[str, Fit],
+                  base: Sequence[cat.FreeParam], stuck: Sequence[str], use_cv: bool, log) -> Choice:
+    """Among significant candidates the lowest AIC wins. Candidates within 2 AIC units have
+    comparable support (Burnham & Anderson); among those the held-out specimens decide
+    (cross-validated where it ran), and the report names the others."""
+    sig = [r for r in results if r["significant"]]
+    if not sig:
+        return Choice(None, [], None)
+    best = min(sig, key=lambda r: r["aic"])
+    tied = [r for r in sig if r["aic"] - best["aic"] < AIC_TIE]
+    judge = "cv_chi2" if use_cv else "holdout_chi2"
+    if len(tied) > 1 and all(r[judge] is not None for r in tied):
+        best = min(tied, key=lambda r: r[judge])
+    winner = next(c for c in cands if c.name == best["name"])
+    tied = [r["name"] for r in tied if r["name"] != best["name"]]
+    # A base fit pinned to a bound is what a missing effect does (a toe softens it); the
+    # effect explains it when its refit brings the base parameters inside their range.
+    # If the refit is pinned too, the effect may stand in for the missing range instead.
+    base_stuck = [q for q in fits[winner.name].at_bound if any(q == b.name for b in base)]
+    if base_stuck:
+        withheld = (f"{winner.name} passes the gate, but with it base parameter(s) "
+                    f"{', '.join(base_stuck)} still sit at a bound of their range: the effect may "
+                    f"stand in for the missing range; widen --free and run again")
+        log(f"not added: {withheld}")
+        return Choice(None, tied, withheld)
+    if stuck:
+        log(f"with {winner.name} the base parameter(s) {', '.join(stuck)} come inside their range")
+    return Choice(winner, tied, None)
+
+
+# --------------------------------------------------------------------------- leftovers
+
+def base_leftover(chi2: float, p_structured: float, alpha: float) -> dict:
+    """The leftover of a model without an added effect: its residual against its own null."""
+    structured = p_structured < alpha
+    return {"chi2": chi2, "null_p_value": p_structured, "structured": structured,
+            "verdict": NOT_EXPLAINED if structured else WITHIN_NULL}
+
+
+@dataclass
+class Leftovers:
+    """Stage 8's output: what the added effect leaves, a second effect, the parameters' intervals."""
+
+    leftover: dict
+    second: Optional[dict] = None
+    intervals: Optional[Dict[str, dict]] = None
+
+
+def leftovers(cfg, bs: "BaseStage", null: NullGate, winner: Optional[cat.Candidate],
+              models: Mapping[str, Model], fits: Mapping[str, Fit], des: "Design", trigger_N,
+              rng: np.random.Generator, log) -> Leftovers:
+    """Honest leftovers: is the residual of the improved model still structured against its
+    own null? If so, try a second catalogue effect under the same gate."""
+    if winner is None:
+        return Leftovers(base_leftover(bs.fit.chi2, null.p_structured, cfg.alpha))
+    final, obj = fits[winner.name], bs.objective
+    intervals = bootstrap_parameters(obj, models[winner.name], final, cfg.null_replicates, rng)
+    rest = [c for c in des.candidates if c.name != winner.name]
+    alt = [Model(des.surrogate, des.base, (winner, c), trigger_N=trigger_N) for c in rest]
+    chi_w, gains_w = null_improvements(obj, models[winner.name], final, alt, cfg.null_replicates, rng)
+    p_left = _p_value(chi_w, final.chi2)
+    leftover = {"chi2": final.chi2, "null_p_value": p_left, "structured": bool(p_left < cfg.alpha)}
+    second = None
+    if leftover["structured"] and rest:
+        second = _second_effect(cfg, obj, final, alt, rest, gains_w, leftover)
+    else:
+        leftover["verdict"] = WITHIN_NULL if not leftover["structured"] else NOT_EXPLAINED
+    log(f"residual after {winner.name}: null p = {p_left:.3g}; {leftover['verdict']}")
+    return Leftovers(leftover, second, intervals)
+
+
+def _second_effect(cfg, obj: Objective, final: Fit, alt: Sequence[Model], rest: Sequence[cat.Candidate],
+                   gains_w: np.ndarray, leftover: dict) -> Optional[dict]:
+    """The best second effect beside the winner, if it passes the winner's null gate and AIC;
+    ``leftover`` gets the try and the verdict."""
+    thr2 = float(np.quantile(gains_w.max(axis=1), 1.0 - cfg.alpha))
+    tries = []
+    for m2, c in zip(alt, rest):
+        f2 = fit_model(m2, obj)
+        tries.append((final.chi2 - f2.chi2, c, f2))
+    g2, c2, f2 = max(tries, key=lambda t: t[0])
+    leftover.update({"second_threshold": thr2, "best_second": c2.name, "best_second_gain": g2})
+    if g2 > thr2 and f2.chi2 + 2 * len(f2.values) < final.chi2 + 2 * len(final.values):
+        leftover["verdict"] = f"second effect {c2.name} explains part of the residual"
+        return {"name": c2.name,
+                "parameters": {q.name: {"value": f2.values[q.name], "sd": f2.sd.get(q.name),
+                                        "unit": q.unit} for q in c2.params},
+                "chi2": f2.chi2, "delta_chi2": g2}
+    leftover["verdict"] = NOT_EXPLAINED
+    return None
