@@ -86,9 +86,10 @@ def scene_geometry(scene) -> SceneGeometry:
     body = scene.bodies[0]
     if not isinstance(body, StalkBody):
         raise ValueError("the loop's geometric effects need bodies.0 to be a stalk")
-    iw = next((i for i, w in enumerate(scene.walls) if w.role == "loading"), None)
-    if iw is None:
+    loading = scene.loading_wall
+    if loading is None:
         raise ValueError("the scene has no loading wall (role = \"loading\")")
+    iw = next(i for i, w in enumerate(scene.walls) if w is loading)
     c = tuple(1e3 * x for x in body.center_m)
     return SceneGeometry(1e3 * body.diameter_m, c, iw, tuple(1e3 * x for x in scene.walls[iw].point_m),
                          c[2] - 0.5e3 * body.diameter_m)

@@ -14,6 +14,7 @@ from pathlib import Path
 from tdem.errors import DataError
 from tdem.loop.config import LoopConfig
 from tdem.measure.cli import parse_trigger
+from tdem.measure.curve import TRIGGER_FRACTION, bin_curve
 
 
 def register(subparsers) -> None:
@@ -52,7 +53,7 @@ def register(subparsers) -> None:
     p.add_argument("--frame", metavar="FILE", help="frame-stiffness run subtracted from every curve")
     p.add_argument("--trigger", metavar="FORCE",
                    help="first-contact force for the measured and the simulated curves, e.g. '5 g' "
-                        "(default: 2 %% of the mean measured peak force)")
+                        f"(default: {100 * TRIGGER_FRACTION:g} %% of the mean measured peak force)")
     p.add_argument("--geometry", metavar="FILE",
                    help="measured specimen geometry: CSV/TSV with columns specimen, diameter (mm); "
                         "each curve is scaled to the model's diameter and diameter_scaling is not fitted")
@@ -293,9 +294,8 @@ def _read_specimens(args, conf: dict):
     files = list(args.measured or [])
     trigger = parse_trigger(args.trigger or conf.get("trigger"))
     if trigger is None:
-        # one trigger for every curve: 2 % of the mean peak of the records as read
+        # one trigger for every curve: TRIGGER_FRACTION of the mean peak of the records as read
         first = m.read_measured(files, frame=args.frame)
-        from tdem.measure.curve import TRIGGER_FRACTION, bin_curve
         trigger = TRIGGER_FRACTION * sum(float(bin_curve(s.displacement_mm, s.force_N)[1].max())
                                          for s in first) / len(first)
     specimens = m.read_measured(files, frame=args.frame, trigger_N=trigger)

@@ -13,7 +13,7 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import numpy as np
 
 from tdem.loop.surrogate import curve_on_grid
-from tdem.measure.curve import (RUPTURE_DROP_FRACTION, bin_curve, find_rupture, first_contact,
+from tdem.measure.curve import (BIN_COUNT, RUPTURE_DROP_FRACTION, bin_curve, find_rupture, first_contact,
                                 initial_stiffness, nrmse, post_peak_drop, zero_at_contact)
 
 
@@ -79,7 +79,7 @@ def zeroed_coarse(d: np.ndarray, f: np.ndarray, trigger_N: float) -> Tuple[np.nd
     every residual."""
     if d.size and d[0] > 0 and f[0] >= trigger_N:
         d, f = np.concatenate([[0.0], d]), np.concatenate([[0.0], f])
-    if d.size > 200:
+    if d.size > BIN_COUNT:   # bin_curve bins it: the full rule
         return contact_zeroed(d, f, trigger_N)
     top = int(np.argmax(f))
     below = np.nonzero(f[: top + 1] < trigger_N)[0]

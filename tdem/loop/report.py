@@ -18,6 +18,7 @@ from typing import List, Mapping, Sequence
 
 from tdem import io as tio
 from tdem.errors import DataError
+from tdem.measure.curve import TRIGGER_FRACTION
 
 
 # --------------------------------------------------------------------------- TOML writer
@@ -184,7 +185,8 @@ def _md_head(rep: dict) -> List[str]:
             f"Specimens used for fitting: {', '.join(rep['specimens']['fit'])}; held out: "
             f"{', '.join(rep['specimens']['holdout']) or 'none'}.", "",
             f"Displacement of every curve, measured and simulated, counts from first contact: the "
-            f"trigger force {rep['trigger_force_N']:.4g} N (2 % of the mean measured peak unless given).", ""]
+            f"trigger force {rep['trigger_force_N']:.4g} N ({100 * TRIGGER_FRACTION:g} % of the mean measured peak "
+            f"unless given).", ""]
 
 
 def _md_result(rep: dict) -> List[str]:
@@ -326,7 +328,7 @@ def write_outputs(res, cfg, out_dir) -> dict:
         vals = res.final_fit.values
         ov = list(cfg.base_overrides) + scene_overrides_for(base, vals, res.winner)
         header = [f"tdem loop: base scene + fitted keys + effect '{res.winner.name}'"]
-        if res.winner.kind != "specimen":
+        if res.winner.kind != cat.KIND_SPECIMEN:
             header.append(f"measuring-chain effect '{res.winner.name}' (not a scene key; apply it to "
                           f"simulated curves, tdem.loop.effects):")
             header += [f"  {p.name} = {vals[p.name]:.6g} {p.unit}" for p in res.winner.params]

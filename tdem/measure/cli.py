@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import List
 
 from tdem.errors import DataError
-from tdem.measure.curve import RUPTURE_DROP_FRACTION
+from tdem.measure.curve import BIN_COUNT, RUPTURE_DROP_FRACTION, TRIGGER_FRACTION
 
 
 def register(subparsers) -> None:
@@ -47,7 +47,7 @@ def register(subparsers) -> None:
                         "measured ruptures follow the rule of its simulations' summary.json")
     p.add_argument("--trigger", metavar="FORCE",
                    help="first contact: the force that starts each curve, e.g. '5 g' or '0.05 N' "
-                        "(default: 2 %% of each specimen's peak force)")
+                        f"(default: {100 * TRIGGER_FRACTION:g} %% of each specimen's peak force)")
     s = p.add_argument_group("summary statistics instead of curves")
     s.add_argument("--rupture-force", metavar="'MEAN +- SD N'")
     s.add_argument("--rupture-displacement", metavar="'MEAN +- SD mm'")
@@ -143,8 +143,8 @@ def _run_curves(args, m, files: List[str]) -> int:
     overall = m.overall(rows)
     doc = {"source": "curves", "files": files, "frame_file": args.frame,
            "drop_fraction": args.drop_fraction,
-           "trigger": args.trigger or "2 % of each specimen's peak force",
-           "rupture_rule": "on the curve binned over 200 equal displacement bins of its travel",
+           "trigger": args.trigger or f"{100 * TRIGGER_FRACTION:g} % of each specimen's peak force",
+           "rupture_rule": f"on the curve binned over {BIN_COUNT} equal displacement bins of its travel",
            "specimens": rows, "overall": overall}
 
     width = max(8, *(len(r["name"]) for r in rows))
