@@ -22,16 +22,15 @@ from typing import Sequence, Tuple
 import numpy as np
 
 from tdem.loop import effects as fx
-from tdem.loop.measured import Specimen
+from tdem.loop.curves import recorded
 from tdem.measure.curve import resample
+from tdem.measure.measured import Specimen
 
 
 def make_specimen(name: str, displacement_mm, force_N, rng: np.random.Generator,
                   model_diameter_mm: float, diameter_sd_mm: float = 0.0,
                   chain: Sequence[Tuple[fx.Effect, dict]] = (), noise_sd_N: float = 0.0,
                   step_mm: float = 0.01) -> Specimen:
-    from tdem.loop.loop import recorded
-
     d = np.asarray(displacement_mm, float)
     f = np.asarray(force_N, float)
     if d.min() > 0:
@@ -50,7 +49,7 @@ def make_specimen(name: str, displacement_mm, force_N, rng: np.random.Generator,
 
 
 def write_csv(path, spec: Specimen) -> Path:
-    """One specimen as a two-column CSV that :func:`tdem.loop.measured.read_measured` reads."""
+    """One specimen as a two-column CSV that :func:`tdem.measure.measured.read_measured` reads."""
     from tdem.io import write_text
 
     lines = ["Distance (mm),Force (N)"]
