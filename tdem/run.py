@@ -20,6 +20,7 @@ force (slow the platen, or lower the density scaling).
 """
 from __future__ import annotations
 
+import contextlib
 import signal
 import sys
 import time
@@ -67,8 +68,21 @@ def run_scene_file(scene_path, out_dir, overrides=None, progress: bool = False) 
     return run_scene(scene, out_dir, progress=progress)
 
 
-class _Interrupted(Exception):
-    pass
+@contextlib.contextmanager
+def _sigterm_as_ctrl_c():
+    """Inside, SIGTERM behaves like Ctrl-C (flush the outputs and stop); the old handler comes back after."""
+    def on_term(signum, frame):
+        raise KeyboardInterrupt
+
+    try:
+        previous = signal.signal(signal.SIGTERM, on_term)
+    except ValueError:  # not the main thread (sweep worker threads)
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def run_scene(scene, out_dir, progress: bool = True, snapshots=None, vtk=None, simulation=None) -> dict:
@@ -79,29 +93,27 @@ def run_scene(scene, out_dir, progress: bool = True, snapshots=None, vtk=None, s
     out.mkdir(parents=True, exist_ok=True)
     # a previous summary would look like this run's result until the new one lands
     (out / "summary.json").unlink(missing_ok=True)
-    previous = {}
-
-    def on_term(signum, frame):  # SIGTERM behaves like Ctrl-C: flush and stop
-        raise KeyboardInterrupt
-
-    try:
-        previous[signal.SIGTERM] = signal.signal(signal.SIGTERM, on_term)
-    except ValueError:  # not the main thread (sweep worker threads)
-        pass
-    try:
+    with _sigterm_as_ctrl_c():
+        # interrupted or failed before the first step: nothing was computed, nothing is written
         t_build = time.perf_counter()
         sim = simulation or Simulation(scene)
         build_s = time.perf_counter() - t_build
         recorder = Recorder(sim, out, snapshots=scene.output.snapshots if snapshots is None else snapshots,
                             vtk=scene.output.vtk if vtk is None else vtk)
-    except BaseException:
-        # interrupted or failed before the first step: nothing was computed, nothing is written
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
-        raise
+        t0 = time.perf_counter()
+        error = _advance(sim, recorder, t0, progress)
+    wall_time = time.perf_counter() - t0
+    summary = recorder.finish(wall_time_s=wall_time, build_time_s=build_s, error=error)
+    if error is not None:
+        if error.startswith("interrupted"):
+            raise KeyboardInterrupt
+        raise SimulationAborted(f"{error}; partial outputs in {out} are marked incomplete")
+    return summary
+
+
+def _advance(sim, recorder: "Recorder", t0: float, progress: bool):
+    """Step ``sim`` to its end, sampling as ``recorder`` asks; the error that stopped it, or None."""
     bar = None
-    error = None
-    t0 = time.perf_counter()
     try:
         total = sim._end_step
         if progress and np.isfinite(total):
@@ -122,21 +134,13 @@ def run_scene(scene, out_dir, progress: bool = True, snapshots=None, vtk=None, s
                                     f"{sim.n_particles * sim.steps / max(elapsed, 1e-9):.3g} particle-steps/s, "
                                     f"bonds {recorder.last_intact}", refresh=False)
     except KeyboardInterrupt:
-        error = "interrupted (Ctrl-C or SIGTERM)"
+        return "interrupted (Ctrl-C or SIGTERM)"
     except SimulationAborted as exc:
-        error = str(exc)
+        return str(exc)
     finally:
         if bar is not None:
             bar.close()
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
-    wall_time = time.perf_counter() - t0
-    summary = recorder.finish(wall_time_s=wall_time, build_time_s=build_s, error=error)
-    if error is not None:
-        if error.startswith("interrupted"):
-            raise KeyboardInterrupt
-        raise SimulationAborted(f"{error}; partial outputs in {out} are marked incomplete")
-    return summary
+    return None
 
 
 def run_ensemble(scenes, out_dirs, progress: bool = False) -> list:
@@ -157,79 +161,88 @@ def run_ensemble(scenes, out_dirs, progress: bool = False) -> list:
     for o in outs:
         o.mkdir(parents=True, exist_ok=True)
         (o / "summary.json").unlink(missing_ok=True)
-    previous = {}
-
-    def on_term(signum, frame):
-        raise KeyboardInterrupt
-
-    try:
-        previous[signal.SIGTERM] = signal.signal(signal.SIGTERM, on_term)
-    except ValueError:  # not the main thread
-        pass
-    bar = None
-    results: list = [None] * len(scenes)
-    try:
+    with _sigterm_as_ctrl_c():
         t_build = time.perf_counter()
         ens = Ensemble(scenes)
-        build_s = time.perf_counter() - t_build
-        recs = [Recorder(m, o, snapshots=0, vtk=0) for m, o in zip(ens.members, outs)]
-        t0 = time.perf_counter()
-        batch_info = {"size": len(scenes), "particles": int(ens.engine.s.N), "build_time_s": build_s}
+        run = _EnsembleRun(ens, outs, time.perf_counter() - t_build)
+        run.advance(progress)
+    return run.results
 
-        def close(r, error=None):
-            ens.retire(r, error)
-            info = dict(batch_info, index=r, batch_wall_time_s=time.perf_counter() - t0)
-            summary = recs[r].finish(wall_time_s=info["batch_wall_time_s"], build_time_s=build_s, error=error,
-                                     extra={"batch": info})
-            results[r] = summary if error is None else SimulationAborted(
-                f"{error}; partial outputs in {outs[r]} are marked incomplete")
 
-        def sample(r):
-            try:
-                recs[r].sample()
-            except SimulationAborted as exc:
-                close(r, str(exc))
+class _EnsembleRun:
+    """The members of one ensemble, their recorders and how each one ended."""
 
+    def __init__(self, ens, outs, build_s: float):
+        self.ens = ens
+        self.outs = outs
+        self.build_s = build_s
+        self.recs = [Recorder(m, o, snapshots=0, vtk=0) for m, o in zip(ens.members, outs)]
+        self.t0 = time.perf_counter()
+        self.info = {"size": len(outs), "particles": int(ens.engine.s.N), "build_time_s": build_s}
+        self.results: list = [None] * len(outs)
+
+    def close(self, r: int, error=None) -> None:
+        """Member ``r`` has ended: write its outputs, keep its summary (or its error)."""
+        self.ens.retire(r, error)
+        info = dict(self.info, index=r, batch_wall_time_s=time.perf_counter() - self.t0)
+        summary = self.recs[r].finish(wall_time_s=info["batch_wall_time_s"], build_time_s=self.build_s,
+                                      error=error, extra={"batch": info})
+        self.results[r] = summary if error is None else SimulationAborted(
+            f"{error}; partial outputs in {self.outs[r]} are marked incomplete")
+
+    def sample(self, r: int) -> None:
+        try:
+            self.recs[r].sample()
+        except SimulationAborted as exc:
+            self.close(r, str(exc))
+
+    def advance(self, progress: bool) -> None:
+        """Step the members together to their ends; a member closes when it finishes or fails."""
+        ens, n = self.ens, len(self.outs)
+        bar = None
         if progress:
             from tqdm import tqdm
 
             bar = tqdm(total=int(sum(m._end_step for m in ens.members)), unit="step", dynamic_ncols=True,
-                       file=sys.stderr, desc=f"batch of {len(scenes)}")
-        for r in range(len(scenes)):
-            sample(r)
+                       file=sys.stderr, desc=f"batch of {n}")
         try:
-            while True:
-                live = [r for r in ens.live if results[r] is None]
-                for r in range(len(scenes)):
-                    if results[r] is None and r not in live:   # finished (its last sample is taken)
-                        close(r, ens.errors.get(r))
-                if not live:
-                    break
-                target = {r: ens.members[r].steps + recs[r].steps_to_next_sample() for r in live}
-                done = ens.step(min(target[r] - ens.members[r].steps for r in live))
-                if done == 0:
-                    break
-                for r in live:
-                    if results[r] is not None:
-                        continue
-                    if r in ens.errors:
-                        close(r, ens.errors[r])
-                    elif ens.members[r].steps == target[r] or ens.members[r].finished:
-                        sample(r)
-                if bar is not None:
-                    bar.update(done * len(live))
-                    bar.set_postfix_str(f"{len(live)} running, {ens.engine.s.N} particles", refresh=False)
+            for r in range(n):
+                self.sample(r)
+            while self._step(bar):
+                pass
         except KeyboardInterrupt:
-            for r in range(len(scenes)):
-                if results[r] is None:
-                    close(r, "interrupted (Ctrl-C or SIGTERM)")
+            for r in range(n):
+                if self.results[r] is None:
+                    self.close(r, "interrupted (Ctrl-C or SIGTERM)")
             raise
-    finally:
+        finally:
+            if bar is not None:
+                bar.close()
+
+    def _step(self, bar) -> bool:
+        """Close the finished members, then step the live ones to the next sample; False when all ended."""
+        ens = self.ens
+        live = [r for r in ens.live if self.results[r] is None]
+        for r in range(len(self.outs)):
+            if self.results[r] is None and r not in live:   # finished (its last sample is taken)
+                self.close(r, ens.errors.get(r))
+        if not live:
+            return False
+        target = {r: ens.members[r].steps + self.recs[r].steps_to_next_sample() for r in live}
+        done = ens.step(min(target[r] - ens.members[r].steps for r in live))
+        if done == 0:
+            return False
+        for r in live:
+            if self.results[r] is not None:
+                continue
+            if r in ens.errors:
+                self.close(r, ens.errors[r])
+            elif ens.members[r].steps == target[r] or ens.members[r].finished:
+                self.sample(r)
         if bar is not None:
-            bar.close()
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
-    return results
+            bar.update(done * len(live))
+            bar.set_postfix_str(f"{len(live)} running, {ens.engine.s.N} particles", refresh=False)
+        return True
 
 
 class Recorder:

@@ -21,9 +21,9 @@ def force_N(r_mm, mu, seed):
     return 10 + 150 * (r_mm - 0.6) + 40 * (mu - 0.2) - 120 * (r_mm - 0.8) ** 2 + 0.02 * math.sin(seed)
 
 
-def analytic_runner(scene_path, out_dir, overrides):
+def analytic_runner(spec, out_dir):
     v = {}
-    for o in overrides:
+    for o in spec.overrides:
         k, val = o.split("=", 1)
         v[k] = float(val.split()[0])        # radius comes as "0.8 mm": the value is in mm
     f = force_N(v["bond.disk_radius"], v["interactions.0.static_friction"], int(v["simulation.seed"]))
@@ -151,5 +151,5 @@ def test_calibrate_chain_with_analytic_runner(tmp_path):
     assert res2["validation"].values == v.values
 
 
-def _must_not_run(scene_path, out_dir, overrides):
+def _must_not_run(spec, out_dir):
     raise AssertionError("a finished run was run again")

@@ -18,7 +18,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from tdem.doe import store as st
+from tdem.runs import store as st
 from tdem.doe.sweep import run_study
 from tdem.errors import DataError
 
@@ -74,7 +74,8 @@ def force_N(radius_m, mu, stiffness, seed):
     return 10 + 150 * (r_mm - 0.6) + 40 * (mu - 0.2) + 2e-7 * (stiffness - 3.2e7) + 0.1 * np.sin(seed)
 
 
-def analytic_runner(scene_path, out_dir, overrides):
+def analytic_runner(spec, out_dir):
+    overrides = spec.overrides
     v = parse_overrides(overrides)
     if v.get("interactions.0.static_friction", 0) > 0.79 and v.get("bond.disk_radius", 0) > 0.99e-3:
         raise ValueError("analytic runner refuses mu 0.8 with R 1.0 mm")
@@ -85,8 +86,8 @@ def analytic_runner(scene_path, out_dir, overrides):
             "n_bonds": 100, "n_bonds_broken": 5, "wall_time_s": 0.01, "complete": True}
 
 
-def ok_runner(scene_path, out_dir, overrides):
-    v = parse_overrides(overrides)
+def ok_runner(spec, out_dir):
+    v = parse_overrides(spec.overrides)
     seed = int(v["simulation.seed"])
     f = force_N(v["bond.disk_radius"], v["interactions.0.static_friction"], v["bond.normal_stiffness_per_area"], seed)
     return {"rupture_force_N": f, "rupture_displacement_mm": 3.0, "wall_time_s": 0.01, "complete": True}
@@ -189,9 +190,9 @@ def test_sigkill_mid_sweep_is_recoverable(study_file, tmp_path):
         sys.path.insert(0, {str(Path(__file__).parent)!r})
         from test_doe_sweep import ok_runner
         from tdem.doe.sweep import run_study
-        def slow(scene, out, ov):
+        def slow(spec, out):
             time.sleep(0.4)
-            return ok_runner(scene, out, ov)
+            return ok_runner(spec, out)
         run_study({str(study_file)!r}, {str(out)!r}, runner=slow, progress=False)
     """)
     proc = subprocess.Popen([sys.executable, "-c", script])
@@ -267,9 +268,9 @@ disk_radius = 7.8e-4
 
 
 def _spec(scene, *overrides):
-    from tdem.doe.study import RunSpec
+    from tdem.doe.study import DesignRun
 
-    return RunSpec("r-001", 1, "factorial", {}, {}, 1, str(scene), tuple(overrides))
+    return DesignRun("r-001", 1, "factorial", {}, {}, 1, str(scene), tuple(overrides))
 
 
 @pytest.fixture
@@ -298,7 +299,7 @@ def test_run_key_is_of_the_values_not_their_spelling(particle_scene, tmp_path):
 
 
 def test_run_key_changes_with_a_named_csv_file_and_the_code(particle_scene, monkeypatch):
-    from tdem import runkey
+    from tdem.runs import key as runkey
 
     key = _spec(particle_scene).spec_hash()
     packing = particle_scene.parent / "packing.csv"
@@ -310,7 +311,7 @@ def test_run_key_changes_with_a_named_csv_file_and_the_code(particle_scene, monk
 
 
 def test_resumed_sweep_refuses_results_of_another_engine(study_file, tmp_path, monkeypatch):
-    from tdem import runkey
+    from tdem.runs import key as runkey
 
     out = tmp_path / "out"
     run_study(study_file, out, runner=ok_runner, progress=False)

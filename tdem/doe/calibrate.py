@@ -111,6 +111,38 @@ def ccd_study(template: Study, path_study: Study, screen_study: Study, coding: d
     return replace(template, factors=tuple(factors))
 
 
+def _carried_along(screen: an.ScreeningResult, alpha: float, out: Path):
+    """The screening with two factors at least, and a sentence on the one carried along, if any.
+
+    A response surface needs two factors: when the screening finds only one
+    significant, the next largest effect is carried along (and said so).
+    """
+    if not screen.significant:
+        raise DataError(f"no factor is significant at alpha {alpha} in the screening ({out / 'screening'}); "
+                        f"widen the factor ranges or raise alpha")
+    if len(screen.significant) >= 2 or len(screen.effects) < 2:
+        return screen, ""
+    ranked = list(screen.effects.assign(abs_t=screen.effects["t"].abs())
+                  .sort_values("abs_t", ascending=False)["code"])
+    extra = [c for c in ranked if c not in screen.significant][: 2 - len(screen.significant)]
+    note = (f" Only {', '.join(screen.significant)} is significant; {', '.join(extra)} (next largest "
+            "|t|) is carried into the path and the response surface, which needs two factors.")
+    return replace(screen, significant=list(screen.significant) + extra), note
+
+
+def _path_study(screen_study: Study, screen: an.ScreeningResult, tpl: Study, target: float):
+    """The path study to sweep, and how its steps were chosen (a phrase for the report)."""
+    if tpl.design.get("from_screening"):
+        pstudy = auto_path_study(screen_study, screen, tpl, target)
+        return pstudy, (f"steps from the screening coefficients, key factor {pstudy.design['key_factor']} at "
+                        f"{pstudy.design['key_step_coded']} coded units per step")
+    varied = [f.code for f in tpl.varied]
+    note = "steps as written in the path study"
+    if set(varied) != set(screen.significant):
+        note += f" (it varies {', '.join(varied)}; the screening found {', '.join(screen.significant)} significant)"
+    return tpl, note
+
+
 def calibrate(inputs, target: float, out_dir, workers: int = 1, scheduler=None, runner=None, progress: bool = True,
               validate: int = 3, alpha: float = 0.05, batch: Optional[int] = None) -> dict:
     out = Path(out_dir)
@@ -129,33 +161,10 @@ def calibrate(inputs, target: float, out_dir, workers: int = 1, scheduler=None, 
     sres = sweep(st["screening"], "screening")
     scr = report.analyze(out / "screening", design="pb", response=resp, out_dir=out / "screening" / "analysis",
                          alpha=alpha)
-    screen = scr.result
-    if not screen.significant:
-        raise DataError(f"no factor is significant at alpha {alpha} in the screening ({out / 'screening'}); "
-                        f"widen the factor ranges or raise alpha")
-    # A response surface needs two factors at least: when the screening finds
-    # only one significant, the next largest effect is carried along (and said so).
-    carried_note = ""
-    if len(screen.significant) < 2 and len(screen.effects) >= 2:
-        ranked = list(screen.effects.assign(abs_t=screen.effects["t"].abs())
-                      .sort_values("abs_t", ascending=False)["code"])
-        extra = [c for c in ranked if c not in screen.significant][: 2 - len(screen.significant)]
-        carried_note = (f" Only {', '.join(screen.significant)} is significant; {', '.join(extra)} (next largest "
-                        "|t|) is carried into the path and the response surface, which needs two factors.")
-        screen = replace(screen, significant=list(screen.significant) + extra)
+    screen, carried_note = _carried_along(scr.result, alpha, out)
     # 2. path
     tpl = st["path"]
-    if tpl.design.get("from_screening"):
-        pstudy = auto_path_study(st["screening"], screen, tpl, target)
-        path_note = (f"steps from the screening coefficients, key factor {pstudy.design['key_factor']} at "
-                     f"{pstudy.design['key_step_coded']} coded units per step")
-    else:
-        pstudy = tpl
-        varied = [f.code for f in tpl.varied]
-        path_note = "steps as written in the path study"
-        if set(varied) != set(screen.significant):
-            path_note += (f" (it varies {', '.join(varied)}; the screening found {', '.join(screen.significant)} "
-                          f"significant)")
+    pstudy, path_note = _path_study(st["screening"], screen, tpl, target)
     pres_sweep = sweep(pstudy, "path")
     par = report.analyze(out / "path", design="path", response=resp, out_dir=out / "path" / "analysis",
                          target=target)

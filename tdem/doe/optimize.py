@@ -23,7 +23,7 @@ import numpy as np
 from tdem import io as tio
 from tdem.doe.analysis import SurfaceModel
 from tdem.doe.designs import relative_error_pct
-from tdem.doe.study import RunSpec, Study, format_override, unit_label
+from tdem.doe.study import DesignRun, Study, format_override, unit_label
 from tdem.errors import DataError
 
 
@@ -202,7 +202,7 @@ def validation_stats(values: Sequence[float], target: float, predicted: float, s
                       float(relative_error_pct(mean, target)))
 
 
-def validation_specs(study: Study, model: SurfaceModel, actual: np.ndarray, n: int, first_seed: int = 1001) -> List[RunSpec]:
+def validation_specs(study: Study, model: SurfaceModel, actual: np.ndarray, n: int, first_seed: int = 1001) -> List[DesignRun]:
     """N runs at one setting with different packing seeds (seeds unlike the design's, by default)."""
     held = [f for f in study.factors if f.code not in model.codes]
     by_code = {f.code: f for f in study.factors}
@@ -217,7 +217,7 @@ def validation_specs(study: Study, model: SurfaceModel, actual: np.ndarray, n: i
             ov.append(format_override(by_code[c].key, float(v), by_code[c].unit))
         ov.append(f"simulation.seed={seed}")
         coded = {c: float(by_code[c].coded(v)) for c, v in zip(model.codes, actual)}
-        specs.append(RunSpec(f"val-{r + 1:02d}", r + 1, "validation", coded,
+        specs.append(DesignRun(f"val-{r + 1:02d}", r + 1, "validation", coded,
                              {c: float(v) for c, v in zip(model.codes, actual)}, seed, study.scene_path, tuple(ov)))
     return specs
 
@@ -236,7 +236,7 @@ def validate(model: SurfaceModel, actual: np.ndarray, n: int, out_dir, target: f
     specs = validation_specs(vstudy, model, actual, n, first_seed)
     run_specs(vstudy, out_dir, workers=workers, scheduler=scheduler, runner=runner, progress=progress,
                     specs=specs)
-    from tdem.doe.store import RunStore
+    from tdem.runs.store import RunStore
     store = RunStore(out_dir, [f.code for f in vstudy.varied], vstudy.responses)
     try:
         rows = {r["run_id"]: r for r in store.rows()}

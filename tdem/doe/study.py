@@ -36,12 +36,13 @@ from __future__ import annotations
 import math
 import re
 import tomllib
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Dict, List, Optional, Tuple
 
 from tdem.doe import designs
 from tdem.errors import DataError
+from tdem.runs.spec import RunSpec
 
 DESIGN_TYPES = ("plackett_burman", "central_composite", "path", "full_factorial")
 _CODE_RE = re.compile(r"^[A-Za-z][A-Za-z0-9]*$")
@@ -97,7 +98,9 @@ def unit_label(unit: str) -> str:
 
 
 @dataclass(frozen=True)
-class RunSpec:
+class DesignRun:
+    """One design point of a study as a run: its place in the design and its run spec."""
+
     run_id: str
     std_order: int
     point_type: str
@@ -107,22 +110,16 @@ class RunSpec:
     scene_path: str
     overrides: Tuple[str, ...]
 
+    @property
+    def spec(self) -> RunSpec:
+        return RunSpec(self.run_id, self.scene_path, self.overrides, label=self.run_id)
+
     def spec_hash(self) -> str:
-        """What this run computes (:func:`tdem.runkey.run_key`: the canonical scene after the
-        overrides, the files it names, the code), so a resumed sweep never mixes in results of
-        another scene, data file or engine.
-
-        A scene file that does not load keys by its bytes instead
-        (:func:`tdem.runkey.file_run_key`): a custom runner's stand-in, or a scene
-        the real runner will refuse, recording the run as failed (failed runs are retried).
-        """
-        from tdem.errors import SceneError
-        from tdem.runkey import file_run_key, run_key
-
-        try:
-            return run_key(self.scene_path, self.overrides)
-        except SceneError:
-            return file_run_key(self.scene_path, self.overrides)
+        """What this run computes (:meth:`tdem.runs.spec.RunSpec.key`), so a resumed sweep never
+        mixes in results of another scene, data file or engine. A scene that does not load keys by
+        its bytes: an injected runner's stand-in, or a scene the real runner will refuse, recording
+        the run as failed (failed runs are retried)."""
+        return self.spec.key(scene_must_load=False)
 
 
 @dataclass(frozen=True)
@@ -182,7 +179,7 @@ class Study:
             return pts
         raise DataError(f"{self._where()}: [design] type {t!r} is unknown; allowed: {', '.join(DESIGN_TYPES)}")
 
-    def runs(self) -> List[RunSpec]:
+    def runs(self) -> List[DesignRun]:
         prefix = {"plackett_burman": "pb", "central_composite": "ccd", "path": "path",
                   "full_factorial": "ff"}[self.design_type]
         pts = self.coded_points()
@@ -209,7 +206,7 @@ class Study:
             ov += [format_override(f.key, f.centre, f.unit) for f in self.held]
             ov += [format_override(f.key, actual[f.code], f.unit) for f in self.varied]
             ov.append(f"simulation.seed={seed}")
-            specs.append(RunSpec(run_id, i + 1, p.point_type, coded, actual, seed, self.scene_path, tuple(ov)))
+            specs.append(DesignRun(run_id, i + 1, p.point_type, coded, actual, seed, self.scene_path, tuple(ov)))
         return specs
 
     def response_unit(self, name: str) -> str:
@@ -288,6 +285,55 @@ def _num(where: str, tbl: dict, key: str, default=None, required=False):
     return float(v)
 
 
+def _factor_from_table(where: str, ft: dict) -> Factor:
+    """One [[factor]] table, checked: its coding (centre, half range) from low/high or centre/step_coded."""
+    code = ft.get("code")
+    if not isinstance(code, str) or not _CODE_RE.match(code):
+        raise DataError(f"{where}: code must be letters/digits starting with a letter (e.g. 'A'), got {code!r}")
+    where += f" (code {code!r})"
+    key = ft.get("key")
+    if not isinstance(key, str) or "." not in key:
+        raise DataError(f"{where}: key must be the scene key it overrides, e.g. 'bond.disk_radius'")
+    if key in RESERVED_KEYS:
+        raise DataError(f"{where}: key {key!r} is set per run by the study (packing seed); it cannot be a factor")
+    unit = ft.get("unit", "-")
+    if not isinstance(unit, str):
+        raise DataError(f"{where}: unit must be a string such as 'mm' or '-'")
+    if _si_factor(unit) is None:
+        raise DataError(f"{where}: unit {unit!r} is not understood; use e.g. '-', 'mm', 'Pa', 'N/m^3'")
+    for k in ft:
+        if k not in ("code", "name", "key", "unit", "low", "centre", "center", "high", "step_coded",
+                     "vary", "step", "base"):
+            raise DataError(f"{where}: unknown key {k!r}; allowed: code, name, key, unit, low, centre, high, "
+                            f"step_coded, vary, step, base")
+    low = _num(where, ft, "low")
+    high = _num(where, ft, "high")
+    centre = _num(where, ft, "centre", _num(where, ft, "center"))
+    step_coded = _num(where, ft, "step_coded")
+    if low is not None and high is not None:
+        if not high > low:
+            raise DataError(f"{where}: high ({high} {unit}) must be greater than low ({low} {unit})")
+        mid = 0.5 * (low + high)
+        if centre is not None and not math.isclose(centre, mid, rel_tol=1e-6, abs_tol=1e-9 * (high - low)):
+            raise DataError(f"{where}: centre {centre} {unit} is not the midpoint {mid:g} {unit} of low and "
+                            f"high; the linear coding needs a symmetric range")
+        centre, half = mid, 0.5 * (high - low)
+    elif centre is not None and step_coded is not None:
+        if not step_coded > 0:
+            raise DataError(f"{where}: step_coded must be > 0 (actual change per coded unit)")
+        half = step_coded
+    else:
+        raise DataError(f"{where}: give low and high (actual values at coded -1 and +1), "
+                        f"or centre and step_coded")
+    vary = ft.get("vary", True)
+    if not isinstance(vary, bool):
+        raise DataError(f"{where}: vary must be true or false")
+    step = _num(where, ft, "step")
+    base = _num(where, ft, "base")
+    return Factor(code=code, key=key, unit=unit, centre=centre, half_range=half,
+                  name=str(ft.get("name", "")), vary=vary, step=step, base=base)
+
+
 def load_study(path) -> Study:
     path = Path(path)
     try:
@@ -349,54 +395,7 @@ def study_from_doc(doc: dict, path: Path) -> Study:
     raw = doc.get("factor")
     if not isinstance(raw, list) or not raw:
         raise DataError(f"{src}: no [[factor]] tables; give at least one factor with code, key, unit, low, high")
-    factors = []
-    for i, ft in enumerate(raw):
-        where = f"{src}: [[factor]] #{i + 1}"
-        code = ft.get("code")
-        if not isinstance(code, str) or not _CODE_RE.match(code):
-            raise DataError(f"{where}: code must be letters/digits starting with a letter (e.g. 'A'), got {code!r}")
-        where += f" (code {code!r})"
-        key = ft.get("key")
-        if not isinstance(key, str) or "." not in key:
-            raise DataError(f"{where}: key must be the scene key it overrides, e.g. 'bond.disk_radius'")
-        if key in RESERVED_KEYS:
-            raise DataError(f"{where}: key {key!r} is set per run by the study (packing seed); it cannot be a factor")
-        unit = ft.get("unit", "-")
-        if not isinstance(unit, str):
-            raise DataError(f"{where}: unit must be a string such as 'mm' or '-'")
-        if _si_factor(unit) is None:
-            raise DataError(f"{where}: unit {unit!r} is not understood; use e.g. '-', 'mm', 'Pa', 'N/m^3'")
-        for k in ft:
-            if k not in ("code", "name", "key", "unit", "low", "centre", "center", "high", "step_coded",
-                         "vary", "step", "base"):
-                raise DataError(f"{where}: unknown key {k!r}; allowed: code, name, key, unit, low, centre, high, "
-                                f"step_coded, vary, step, base")
-        low = _num(where, ft, "low")
-        high = _num(where, ft, "high")
-        centre = _num(where, ft, "centre", _num(where, ft, "center"))
-        step_coded = _num(where, ft, "step_coded")
-        if low is not None and high is not None:
-            if not high > low:
-                raise DataError(f"{where}: high ({high} {unit}) must be greater than low ({low} {unit})")
-            mid = 0.5 * (low + high)
-            if centre is not None and not math.isclose(centre, mid, rel_tol=1e-6, abs_tol=1e-9 * (high - low)):
-                raise DataError(f"{where}: centre {centre} {unit} is not the midpoint {mid:g} {unit} of low and "
-                                f"high; the linear coding needs a symmetric range")
-            centre, half = mid, 0.5 * (high - low)
-        elif centre is not None and step_coded is not None:
-            if not step_coded > 0:
-                raise DataError(f"{where}: step_coded must be > 0 (actual change per coded unit)")
-            half = step_coded
-        else:
-            raise DataError(f"{where}: give low and high (actual values at coded -1 and +1), "
-                            f"or centre and step_coded")
-        vary = ft.get("vary", True)
-        if not isinstance(vary, bool):
-            raise DataError(f"{where}: vary must be true or false")
-        step = _num(where, ft, "step")
-        base = _num(where, ft, "base")
-        factors.append(Factor(code=code, key=key, unit=unit, centre=centre, half_range=half,
-                              name=str(ft.get("name", "")), vary=vary, step=step, base=base))
+    factors = [_factor_from_table(f"{src}: [[factor]] #{i + 1}", ft) for i, ft in enumerate(raw)]
     codes = [f.code for f in factors]
     for c in codes:
         if codes.count(c) > 1:
@@ -416,21 +415,3 @@ def study_from_doc(doc: dict, path: Path) -> Study:
     study.runs()   # surfaces design errors (too many factors, bad alpha) at load time
     return study
 
-
-def derive_ccd_study(template: Study, coding: Dict[str, Tuple[float, float]], held: Sequence[Factor] = (),
-                     name: Optional[str] = None) -> Study:
-    """The template CCD study with its varied factors re-coded: coding[code] = (centre, half_range)."""
-    factors = []
-    for f in template.factors:
-        if f.code in coding:
-            c, h = coding[f.code]
-            factors.append(replace(f, centre=float(c), half_range=float(h), vary=True, step=None, base=None))
-        elif f.vary:
-            factors.append(replace(f, vary=False))
-        else:
-            factors.append(f)
-    known = {f.code for f in factors}
-    for h in held:
-        if h.code not in known:
-            factors.append(replace(h, vary=False))
-    return replace(template, factors=tuple(factors), name=name or template.name)

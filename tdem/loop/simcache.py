@@ -1,32 +1,36 @@
-"""Simulated curves on demand, cached on disk by scene hash.
+"""Simulated curves on demand, cached on disk by run key.
 
 The loop asks for many simulations that differ only in a few ``--set``
 overrides (design points of a surrogate, packing seeds, synthetic
-specimens). :func:`simulate` runs those not yet on disk, in parallel worker
-processes started with the *spawn* method (each worker calls ``ti.init``
-once and reuses the runtime for the runs it gets), and returns their curves.
+specimens). :meth:`SimCache.simulate` runs those not yet on disk through
+the one executor (:class:`tdem.runs.executor.Executor`: in this process for
+one worker, else in spawned worker processes that each call ``ti.init``
+once) and returns their curves.
 
-Cache key: :func:`tdem.runkey.run_key` of the scene *after* the overrides
-(the canonical SI scene plus the files it names) and of the engine, builder,
-scene and curve sources (:func:`tdem.runkey.code_hash`), so an edited scene
-or data file or a changed engine never reuses a stale curve. Each entry is a folder ``CACHE/<hash>/`` with
-the ordinary ``curve.csv`` and ``summary.json`` of ``tdem run``.
+Cache key: :meth:`tdem.runs.spec.RunSpec.key` of the scene *after* the
+overrides (the canonical SI scene plus the files it names) and of the
+engine, builder, scene and curve sources, so an edited scene or data file
+or a changed engine never reuses a stale curve. Each entry is a folder
+``CACHE/<key>/`` (:class:`tdem.runs.store.FolderStore`) with the ordinary
+``curve.csv`` and ``summary.json`` of ``tdem run``. An injected runner's
+curves are keyed apart (:func:`tdem.runs.key.runner_key`), so a stand-in
+never serves a curve to a real run from a shared cache folder.
 """
 from __future__ import annotations
 
-import concurrent.futures as cf
 import csv
-import json
-import multiprocessing
-import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Dict, List, Optional, Sequence, Tuple
+from typing import Callable, List, Optional, Sequence, Tuple
 
 import numpy as np
 
 from tdem.errors import DataError
-from tdem.runkey import run_key
+from tdem.runs.executor import Executor, Runner
+from tdem.runs.key import runner_key
+from tdem.runs.spec import RunSpec
+from tdem.runs.store import FolderStore
+from tdem.runs.summary import RunSummary
 
 
 @dataclass(frozen=True)
@@ -34,16 +38,16 @@ class SimCurve:
     """One simulated force-displacement curve and its run summary."""
 
     overrides: Tuple[str, ...]
-    scene_hash: str
+    scene_hash: str        # the run key: the cache folder's name
     displacement_mm: np.ndarray
     force_N: np.ndarray
-    summary: dict
+    summary: RunSummary
     cached: bool           # True when it came from disk without running
 
 
 def scene_key(scene_path, overrides: Sequence[str]) -> str:
-    """The cache folder's name: the run key of the DOE sweep too (:func:`tdem.runkey.run_key`)."""
-    return run_key(scene_path, overrides)
+    """The cache folder's name: the run key of the DOE sweep too (:meth:`tdem.runs.spec.RunSpec.key`)."""
+    return RunSpec("", str(scene_path), tuple(overrides)).key()
 
 
 def _read_curve(folder: Path) -> Tuple[np.ndarray, np.ndarray]:
@@ -54,80 +58,54 @@ def _read_curve(folder: Path) -> Tuple[np.ndarray, np.ndarray]:
     return d, f
 
 
-def _worker(scene_path: str, out_dir: str, overrides: List[str]) -> Tuple[dict, float]:
-    from tdem.run import run_scene_file  # Taichi starts here, in the worker
-
-    t0 = time.perf_counter()
-    summary = run_scene_file(scene_path, out_dir, overrides)
-    return summary, time.perf_counter() - t0
-
-
 class SimCache:
-    """Folder of finished runs keyed by scene hash; counts what it ran."""
+    """Folder of finished runs keyed by run key; counts what it ran.
 
-    def __init__(self, folder, workers: int = 1, log: Optional[Callable[[str], None]] = None):
+    ``runner`` replaces the simulation (:data:`tdem.runs.executor.Runner`:
+    it must write ``curve.csv`` and ``summary.json`` into the folder it is
+    given); None runs the scene.
+    """
+
+    def __init__(self, folder, workers: int = 1, log: Optional[Callable[[str], None]] = None,
+                 runner: Optional[Runner] = None):
         self.folder = Path(folder)
+        self.store = FolderStore(self.folder, required=("summary.json", "curve.csv"))
         self.workers = max(1, int(workers))
+        self.runner = runner
         self.runs_done = 0
         self.run_seconds = 0.0
         # a design of 20-30 coarse runs takes tens of minutes: say when each one ends
         self.log = log
-        self._batch = (0, 0)       # (finished, to run) in the current simulate() call
-        self._labels: Dict[str, str] = {}
 
-    def _entry(self, key: str) -> Path:
-        return self.folder / key
-
-    def _complete(self, key: str) -> bool:
-        p = self._entry(key) / "summary.json"
-        if not p.exists() or not (self._entry(key) / "curve.csv").exists():
-            return False
-        try:
-            return bool(json.loads(p.read_text()).get("complete"))
-        except (OSError, ValueError):
-            return False
+    def key(self, scene_path, overrides: Sequence[str]) -> str:
+        key = scene_key(scene_path, overrides)
+        return key if self.runner is None else runner_key(key, self.runner)
 
     def simulate(self, scene_path, override_sets: Sequence[Sequence[str]]) -> List[SimCurve]:
         """Curves for each override set, running the missing ones in parallel."""
         scene_path = str(scene_path)
-        keys = [scene_key(scene_path, o) for o in override_sets]
-        todo: Dict[str, List[str]] = {}
+        keys = [self.key(scene_path, o) for o in override_sets]
+        todo = {}
         for k, o in zip(keys, override_sets):
-            if not self._complete(k) and k not in todo:
-                todo[k] = list(o)
-        cached = {k: k not in todo for k in keys}
+            if k not in todo and self.store.get(k) is None:
+                todo[k] = RunSpec(k, scene_path, tuple(o))
         if todo:
-            self.folder.mkdir(parents=True, exist_ok=True)
-            jobs = list(todo.items())
-            self._batch = (0, len(jobs))
-            self._labels = {k: " ".join(o) or "scene as written" for k, o in jobs}
-            if self.log:
-                self.log(f"  {len(jobs)} simulation(s) to run, {len(keys) - len(jobs)} from the cache {self.folder}")
-            if self.workers == 1 or len(jobs) == 1:
-                for k, o in jobs:  # in this process: one ti.init for all of them
-                    self._finish(k, *_worker(scene_path, str(self._entry(k)), o))
-            else:
-                ctx = multiprocessing.get_context("spawn")
-                with cf.ProcessPoolExecutor(max_workers=min(self.workers, len(jobs)),
-                                            mp_context=ctx) as pool:
-                    futs = {pool.submit(_worker, scene_path, str(self._entry(k)), o): k for k, o in jobs}
-                    for fut in cf.as_completed(futs):
-                        self._finish(futs[fut], *fut.result())
+            self._run(list(todo.values()), len(keys))
         out = []
         for k, o in zip(keys, override_sets):
-            folder = self._entry(k)
-            summary = json.loads((folder / "summary.json").read_text())
+            folder = self.store.folder(k)
             d, f = _read_curve(folder)
-            out.append(SimCurve(tuple(o), k, d, f, summary, cached[k]))
+            out.append(SimCurve(tuple(o), k, d, f, RunSummary.read(folder), k not in todo))
         return out
 
-    def _finish(self, key: str, summary: dict, seconds: float) -> None:
-        self.runs_done += 1
-        self.run_seconds += seconds
-        done, total = self._batch[0] + 1, self._batch[1]
-        self._batch = (done, total)
+    def _run(self, specs: List[RunSpec], n_asked: int) -> None:
+        self.folder.mkdir(parents=True, exist_ok=True)
         if self.log:
-            self.log(f"  simulation {done}/{total} finished in {seconds:.0f} s: {self._labels.get(key, key)}")
-        if not summary.get("complete"):
-            raise DataError(f"simulation {key} did not complete ({summary.get('error')}); "
-                            f"see {self._entry(key)}")
+            self.log(f"  {len(specs)} simulation(s) to run, {n_asked - len(specs)} from the cache {self.folder}")
+        ex = Executor(workers=self.workers, runner=self.runner, log=self.log)
+        for r in ex.run([(s, self.store.folder(s.run_id)) for s in specs]):
+            self.runs_done += 1
+            self.run_seconds += r.elapsed_s
+            if not r.ok:
+                why = r.error or (r.summary.error if r.summary else None)
+                raise DataError(f"simulation {r.spec.describe()} did not complete ({why}); see {r.out_dir}")

@@ -1,9 +1,16 @@
-"""SQLite store of a sweep: one row per run, committed only when the run has ended.
+"""Stores of finished runs: a sweep's SQLite table and the loop's folder cache.
 
-The run id is the primary key, so a rerun can never duplicate a row. A row
-is written in one transaction after its run returned (finished or failed); a
-run killed mid-way leaves no row and is simply run again next time. SQLite's
-journal makes a SIGKILL during a commit safe: the row is there or not.
+:class:`RunStore` (the DOE sweep): one row per run, committed only when the
+run has ended. The run id is the primary key, so a rerun can never
+duplicate a row; each row carries its run key (``spec_hash``) so a resumed
+sweep refuses results another scene or engine computed. A row is written in
+one transaction after its run returned (finished or failed); a run killed
+mid-way leaves no row and is simply run again next time. SQLite's journal
+makes a SIGKILL during a commit safe: the row is there or not.
+
+:class:`FolderStore` (the loop's simulation cache): one folder per run key
+with the ordinary outputs of ``tdem run``; :meth:`FolderStore.get` finds a
+finished run by its key.
 """
 from __future__ import annotations
 
@@ -15,6 +22,7 @@ from typing import Dict, List, Optional, Sequence
 
 from tdem import io as tio
 from tdem.errors import DataError
+from tdem.runs.summary import RunSummary
 
 DB_NAME = "runs.sqlite"
 CSV_NAME = "runs.csv"
@@ -28,6 +36,8 @@ def _q(name: str) -> str:
 
 
 class RunStore:
+    """A sweep's runs in ``DIR/runs.sqlite``: the design columns, the responses, status and key."""
+
     def __init__(self, directory, factor_codes: Sequence[str], responses: Sequence[str]):
         self.dir = Path(directory)
         self.dir.mkdir(parents=True, exist_ok=True)
@@ -67,10 +77,6 @@ class RunStore:
         with self.con:
             self.con.execute("INSERT OR REPLACE INTO meta(key, value) VALUES (?, ?)", (key, json.dumps(value)))
 
-    def get_meta(self, key: str, default=None):
-        r = self.con.execute("SELECT value FROM meta WHERE key = ?", (key,)).fetchone()
-        return default if r is None else json.loads(r[0])
-
     def finished(self) -> Dict[str, dict]:
         """run_id -> row for runs that ended with status ok."""
         return {r["run_id"]: r for r in self.rows() if r["status"] == STATUS_OK}
@@ -106,3 +112,30 @@ class RunStore:
 
     def close(self):
         self.con.close()
+
+
+class FolderStore:
+    """Finished runs as folders ``ROOT/<run key>/``, each with the outputs of ``tdem run``.
+
+    A folder counts as finished when its summary says complete and every
+    file in ``required`` is there: a run killed mid-way leaves a folder
+    without a complete summary.json, and is run again.
+    """
+
+    def __init__(self, root, required: Sequence[str] = ("summary.json",)):
+        self.root = Path(root)
+        self.required = tuple(required)
+
+    def folder(self, key: str) -> Path:
+        return self.root / key
+
+    def get(self, key: str) -> Optional[RunSummary]:
+        """The summary of the finished run with this key, or None."""
+        folder = self.folder(key)
+        if not all((folder / name).exists() for name in self.required):
+            return None
+        try:
+            summary = RunSummary.read(folder)
+        except (OSError, ValueError, TypeError):
+            return None
+        return summary if summary.complete else None

@@ -1,11 +1,13 @@
 """What a run computes, as one key: the canonical scene, the files it names, the code.
 
-Both stores of finished runs ask this module, so neither serves a result
-that another scene, another data file or another engine computed:
+Every store of finished runs asks this module (through
+:meth:`tdem.runs.spec.RunSpec.key`), so none serves a result that another
+scene, another data file or another engine computed:
 
-* the DOE sweep (:meth:`tdem.doe.study.RunSpec.spec_hash`): a resumed sweep
-  refuses an output folder whose finished runs have another key;
-* the loop's simulation cache (:mod:`tdem.loop.simcache`): one folder per key.
+* the DOE sweep: a resumed sweep refuses an output folder whose finished
+  runs have another key;
+* the loop's simulation cache (:class:`tdem.runs.store.FolderStore`): one
+  folder per key.
 
 The scene part is :func:`tdem.scene.scene_digest`: the validated scene in SI
 units, so ``3.2e7`` and ``"32000000 N/m^3"`` give one key, plus the bytes
@@ -21,7 +23,8 @@ _CODE_HASH: Optional[str] = None
 
 # the sources that turn a scene into a curve and its summary.json: the scene loader and
 # units, the builder, the engine, the runner and the curve rules (rupture, stiffness)
-_CODE_GLOBS = ("engine/*.py", "build/*.py", "scene/*.py", "measure/*.py", "run.py", "units.py")
+# (specimen/ is build/'s new name in the issue 16 restructuring; a glob that matches nothing adds nothing)
+_CODE_GLOBS = ("engine/*.py", "build/*.py", "specimen/*.py", "scene/*.py", "measure/*.py", "run.py", "units.py")
 
 
 def code_hash() -> str:
@@ -32,7 +35,7 @@ def code_hash() -> str:
     """
     global _CODE_HASH
     if _CODE_HASH is None:
-        root = Path(__file__).resolve().parent
+        root = Path(__file__).resolve().parent.parent   # the tdem package
         files = sorted({f for pattern in _CODE_GLOBS for f in root.glob(pattern)})
         h = hashlib.sha256()
         for f in files:
@@ -69,3 +72,14 @@ def file_run_key(scene_path, overrides: Sequence[str] = ()) -> str:
         h.update(b"\0" + str(o).encode())
     h.update(f"\0code {code_hash()}".encode())
     return h.hexdigest()
+
+
+def runner_key(key: str, runner) -> str:
+    """``key`` for the runs an injected runner makes: the runner's qualified name mixed in.
+
+    A stand-in (the tests' analytic curves) writes into the same kind of
+    folder as the simulation; keyed apart, its curves never answer for a
+    real run in a shared cache.
+    """
+    name = getattr(runner, "__qualname__", type(runner).__qualname__)
+    return hashlib.sha256(f"{key}\0runner {getattr(runner, '__module__', '')}.{name}".encode()).hexdigest()
