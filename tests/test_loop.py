@@ -83,13 +83,11 @@ def sims(tmp_path_factory):
     import concurrent.futures as cf
     import multiprocessing
 
-    from tdem.loop.simcache import scene_key
-
-    todo = [o for o in dict.fromkeys(map(tuple, sets)) if not cache._complete(scene_key(SCENE, list(o)))]
+    todo = [o for o in dict.fromkeys(map(tuple, sets)) if cache.store.get(cache.key(SCENE, o)) is None]
     batched, pooled = todo[:-2], todo[-2:]
     check = tmp_path_factory.mktemp("loop_batch_check")
     halves = [batched[0::2], batched[1::2]]
-    dirs = [[str(cache._entry(scene_key(SCENE, list(o)))) for o in h] for h in halves]
+    dirs = [[str(cache.store.folder(cache.key(SCENE, o))) for o in h] for h in halves]
     if pooled:
         halves[0] = halves[0] + [pooled[-1]]
         dirs[0] = dirs[0] + [str(check)]
@@ -100,7 +98,7 @@ def sims(tmp_path_factory):
     cache.simulate(SCENE, sets)
     assert cache.runs_done == len(pooled)
     if pooled:
-        entry = cache._entry(scene_key(SCENE, list(pooled[-1])))
+        entry = cache.store.folder(cache.key(SCENE, pooled[-1]))
         assert (check / "curve.csv").read_text() == (entry / "curve.csv").read_text()
     return cache_dir
 

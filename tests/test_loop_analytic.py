@@ -2,10 +2,10 @@
 
 The loop's decisions (the null gate, the bound flag, the simulated check,
 the report when nothing is added) do not depend on the DEM: they depend on
-curves, their scatter and the surrogate. Here ``SimCache`` is replaced by
-an analytic "simulator" whose curve depends on the same scene keys the
-loop sets (bond stiffness, cortex factors, strength scatter, seed), with
-packing scatter from the seed. The specimens come from the same analytic
+curves, their scatter and the surrogate. Here the loop's own simulation
+cache and executor get an injected runner: an analytic "simulator" whose
+curve depends on the same scene keys the loop sets (bond stiffness, cortex
+factors, strength scatter, seed), with packing scatter from the seed. The specimens come from the same analytic
 model with other seeds (the loop's model never sees them), diameter
 scatter, 0.7 % force noise, and at most one planted effect. Everything runs
 in seconds and does not depend on the mini scene's force level (the lead
@@ -15,15 +15,19 @@ from __future__ import annotations
 
 import json
 import re
+import tempfile
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from tdem import io as tio
 from tdem.loop import effects as fx
 from tdem.loop import loop as lp
 from tdem.loop import report as rp
 from tdem.loop import synthetic as syn
+from tdem.loop.simcache import SimCache
+from tdem.runs.summary import RunSummary
 
 SCENE = "scenes/orss_mini.toml"
 STOP = "walls.1.stop_displacement=6 mm"
@@ -61,25 +65,42 @@ def analytic_curve(overrides):
     return u, f
 
 
-class FakeCurve:
-    def __init__(self, overrides):
-        self.overrides = tuple(overrides)
-        self.displacement_mm, self.force_N = analytic_curve(overrides)
+CURVE_COLUMNS = ["time_s", "displacement_mm", "force_N", "intact_bonds", "kinetic_energy_J"]
 
 
-class FakeCache:
-    """Stands in for SimCache: same call, analytic curves, counts its runs."""
+def analytic_runner(spec, out_dir, force_scale=1.0):
+    """The stand-in simulator as a run: the curve.csv and summary.json a real run writes."""
+    d, f = analytic_curve(spec.overrides)
+    f = force_scale * f
+    tio.write_csv(out_dir / "curve.csv", CURVE_COLUMNS, ((0.0, x, y, 0, 0.0) for x, y in zip(d, f)))
+    summary = RunSummary(complete=True, scene_path=spec.scene_path, peak_force_N=float(f.max()))
+    tio.write_json(out_dir / "summary.json", summary.to_dict())
+    return summary
+
+
+_FOLDER = []
+
+
+def _cache_folder():
+    """One cache folder per test session (the fixture sets it; a script gets a temporary one)."""
+    if not _FOLDER:
+        _FOLDER.append(tempfile.mkdtemp(prefix="tdem-analytic-cache-"))
+    return _FOLDER[0]
+
+
+class FakeCache(SimCache):
+    """The loop's SimCache with the analytic runner injected, in a throwaway folder."""
+
+    runner_fn = staticmethod(analytic_runner)
 
     def __init__(self, cache_dir=None, workers=1, log=None):
-        self.runs_done = 0
-
-    def simulate(self, scene_path, sets):
-        self.runs_done += len(sets)
-        return [FakeCurve(ov) for ov in sets]
+        super().__init__(_cache_folder(), workers=1, runner=type(self).runner_fn)
 
 
 @pytest.fixture(autouse=True)
-def fake_simulator(monkeypatch):
+def fake_simulator(monkeypatch, tmp_path_factory):
+    if not _FOLDER:
+        _FOLDER.append(str(tmp_path_factory.mktemp("analytic_cache")))
     monkeypatch.setattr(lp, "SimCache", FakeCache)
 
 
@@ -211,13 +232,14 @@ def test_base_parameter_at_its_bound_blocks_attribution():
 def test_effect_is_withdrawn_when_the_simulated_check_disagrees(monkeypatch, tmp_path):
     # a simulator whose improved model (any cortex factor) comes out far too stiff when it is
     # really simulated: the surrogate says better, the simulation says worse
+    def lying_runner(spec, out_dir):
+        # the design's cortex level (4) is simulated honestly; the fitted factor of the check is not
+        cortex = [o for o in spec.overrides if o.startswith("bond.cortex_stiffness_factor=")]
+        lie = cortex and _num(cortex[0].split("=", 1)[1]) != LEVELS["bond.cortex_stiffness_factor"][0]
+        return analytic_runner(spec, out_dir, force_scale=3.0 if lie else 1.0)
+
     class Liar(FakeCache):
-        def simulate(self, scene_path, sets):
-            out = super().simulate(scene_path, sets)
-            for c, ov in zip(out, sets):
-                if any(o.startswith("bond.cortex_stiffness_factor=") for o in ov) and len(sets) == 1:
-                    c.force_N = 3.0 * c.force_N
-            return out
+        runner_fn = staticmethod(lying_runner)
 
     monkeypatch.setattr(lp, "SimCache", Liar)
     res = run(specimens(planted=["bond.cortex_stiffness_factor=3"]))

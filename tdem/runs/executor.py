@@ -129,10 +129,13 @@ def run_batch(specs: Sequence[RunSpec], out_dirs: Sequence[str], runner: Optiona
     return [results[spec.run_id] for spec in specs]
 
 
-def _lost(job: Job, err: BaseException) -> List[RunResult]:
-    """Results for the runs of a job whose worker died (e.g. out of memory)."""
-    specs, dirs, _ = job
-    return [RunResult(s, d, error=one_line(err)) for s, d in zip(specs, dirs)]
+def _results_of(fut, job: Job) -> List[RunResult]:
+    """A finished job's results; when its worker died (e.g. out of memory), a failed result per run."""
+    try:
+        return fut.result()
+    except Exception as err:
+        specs, dirs, _ = job
+        return [RunResult(s, d, error=one_line(err)) for s, d in zip(specs, dirs)]
 
 
 class Executor:
@@ -197,12 +200,7 @@ def _run_pool(workers: int, jobs: List[Job], arrived) -> None:
         while live:
             finished, _ = cf.wait(list(live), return_when=cf.FIRST_COMPLETED)
             for fut in finished:
-                job = live.pop(fut)
-                try:
-                    results = fut.result()
-                except Exception as err:
-                    results = _lost(job, err)
-                arrived(results)
+                arrived(_results_of(fut, live.pop(fut)))
             top_up()
     except BaseException:
         ex.shutdown(wait=False, cancel_futures=True)
@@ -227,12 +225,7 @@ def _run_dask(scheduler, jobs: List[Job], arrived) -> None:
             key = f"tdem-run-{job[0][0].run_id}-{time.time_ns()}"
             futs[client.submit(run_batch, *job, pure=False, key=key)] = job
         for fut in as_completed(list(futs)):
-            job = futs.pop(fut)
-            try:
-                results = fut.result()
-            except Exception as err:
-                results = _lost(job, err)
-            arrived(results)
+            arrived(_results_of(fut, futs.pop(fut)))
     except BaseException:
         for f in list(futs):
             f.cancel()

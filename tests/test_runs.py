@@ -1,0 +1,138 @@
+"""tdem.runs: one executor (in this process, pooled, batched), one store, the typed run summary.
+
+The runner is an analytic stand-in (its summary is a formula of the
+overrides), so every result can be checked against the formula and the
+three ways of running against each other; no simulation runs here.
+"""
+import json
+from pathlib import Path
+
+import pytest
+
+from tdem import io as tio
+from tdem.loop.simcache import SimCache, scene_key
+from tdem.runs.executor import Executor, RunResult
+from tdem.runs.key import runner_key
+from tdem.runs.spec import RunSpec
+from tdem.runs.store import FolderStore
+from tdem.runs.summary import RunSummary
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENE = str(ROOT / "scenes" / "orss_mini.toml")
+PAPER_SUMMARY = ROOT / "docs" / "orss_paper_run" / "summary.json"
+
+
+def _value(spec):
+    return float(dict(o.split("=", 1) for o in spec.overrides)["x"])
+
+
+def analytic_runner(spec, out_dir):
+    """rupture force 2 x + 1 N for override x=...; refuses x = 3; writes a curve and its summary."""
+    x = _value(spec)
+    if x == 3.0:
+        raise ValueError("the stand-in refuses x = 3")
+    tio.write_csv(out_dir / "curve.csv", ["time_s", "displacement_mm", "force_N", "intact_bonds",
+                                          "kinetic_energy_J"], [(0.0, 0.0, 0.0, 0, 0.0), (1.0, 1.0, 2 * x + 1, 0, 0.0)])
+    summary = {"complete": True, "error": None, "rupture_force_N": 2 * x + 1, "n_bonds_broken": int(x)}
+    tio.write_json(out_dir / "summary.json", summary)
+    return summary
+
+
+def _specs(n=7):
+    return [RunSpec(f"r{k}", "stand-in.toml", (f"x={k}",)) for k in range(n)]
+
+
+def _outcome(results):
+    return [(r.spec.run_id, r.ok, r.summary.rupture_force_N if r.summary else None, r.error) for r in results]
+
+
+def test_executor_gives_the_same_results_in_process_pooled_and_batched(tmp_path):
+    specs = _specs()
+    runs = {}
+    for name, kw in {"in_process": {}, "pool": {"workers": 2}, "batched": {"workers": 2, "batch": 3},
+                     "batched_in_process": {"batch": 3}}.items():
+        seen = []
+        results = Executor(runner=analytic_runner, **kw).run([(s, tmp_path / name / s.run_id) for s in specs],
+                                                              on_result=seen.append)
+        assert sorted(r.spec.run_id for r in seen) == [s.run_id for s in specs]   # each reported once
+        runs[name] = _outcome(results)
+    expected = [(f"r{k}", k != 3, 2.0 * k + 1 if k != 3 else None,
+                 "ValueError: the stand-in refuses x = 3" if k == 3 else None) for k in range(7)]
+    for name, got in runs.items():
+        assert got == expected, name
+        assert (tmp_path / name / "r5" / "summary.json").exists()
+
+
+def test_executor_progress_lines_name_the_run_and_its_time(tmp_path):
+    lines = []
+    Executor(runner=analytic_runner, log=lines.append).run([(s, tmp_path / s.run_id) for s in _specs(4)])
+    assert len(lines) == 4
+    assert lines[0].startswith("  run 1/4 finished in ") and lines[0].endswith(" s: x=0")
+    assert "failed (ValueError: the stand-in refuses x = 3)" in lines[3]
+
+
+def test_a_runner_that_returns_no_summary_is_a_failed_run(tmp_path):
+    res = Executor(runner=lambda spec, out: 42).run([(RunSpec("r", "s.toml"), tmp_path / "r")])
+    assert isinstance(res[0], RunResult) and not res[0].ok
+    assert res[0].error == "TypeError: the runner returned int, not a RunSummary or summary dict"
+
+
+def counting_runner(spec, out_dir):
+    counting_runner.calls.append(spec.overrides)
+    x = float(spec.overrides[-1].split("=")[1])
+    return analytic_runner(RunSpec(spec.run_id, spec.scene_path, (f"x={x}",)), out_dir)
+
+
+def test_store_serves_a_finished_run_without_running_it_again(tmp_path):
+    counting_runner.calls = []
+    sets = [["simulation.seed=1"], ["simulation.seed=2"], ["simulation.seed=1"]]
+    cache = SimCache(tmp_path, runner=counting_runner)
+    first = cache.simulate(SCENE, sets)
+    assert len(counting_runner.calls) == 2 and cache.runs_done == 2          # the repeated set ran once
+    assert [c.cached for c in first] == [False, False, False]
+    assert first[1].summary.rupture_force_N == 5.0 and first[1].force_N[-1] == 5.0
+    again = SimCache(tmp_path, runner=counting_runner).simulate(SCENE, sets)
+    assert len(counting_runner.calls) == 2 and all(c.cached for c in again)
+    assert [c.summary for c in again] == [c.summary for c in first]
+    # a run killed mid-way (summary not complete) is run again
+    key = again[0].scene_hash
+    folder = FolderStore(tmp_path).folder(key)
+    tio.write_json(folder / "summary.json", {"complete": False, "error": "interrupted (Ctrl-C or SIGTERM)"})
+    assert FolderStore(tmp_path, required=("summary.json", "curve.csv")).get(key) is None
+    SimCache(tmp_path, runner=counting_runner).simulate(SCENE, sets[:1])
+    assert len(counting_runner.calls) == 3
+
+
+def test_a_stand_in_runner_never_answers_for_the_simulation():
+    key = scene_key(SCENE, ["simulation.seed=1"])
+    assert SimCache("unused", runner=counting_runner).key(SCENE, ["simulation.seed=1"]) == \
+        runner_key(key, counting_runner) != key
+    assert SimCache("unused").key(SCENE, ["simulation.seed=1"]) == key == RunSpec("a", SCENE, ("simulation.seed=1",)).key()
+
+
+def test_run_summary_round_trips_summary_json(tmp_path):
+    text = PAPER_SUMMARY.read_text()
+    s = RunSummary.read(PAPER_SUMMARY.parent)
+    assert s.extra == {}                      # every key tdem run writes is a field of the record
+    assert s.rupture_force_N == json.loads(text)["rupture_force_N"]
+    assert s.bonds_broken == json.loads(text)["n_bonds_broken"] and s.particles == 34054
+    tio.write_json(tmp_path / "summary.json", s.to_dict())
+    assert (tmp_path / "summary.json").read_text() == text       # same keys, order, values
+    assert RunSummary.read(tmp_path) == s
+    assert s.response("n_bonds_broken") == s.bonds_broken and s.response("no_such_key") is None
+
+
+def test_run_summary_keeps_what_it_does_not_know():
+    d = {"complete": False, "error": "blow-up", "my_metric_N": 3.5, "batch": {"size": 4, "index": 1}}
+    s = RunSummary.from_dict(d)
+    assert not s.complete and s.extra == {"my_metric_N": 3.5} and s.batch["index"] == 1
+    assert s.to_dict() == d and list(s.to_dict()) == list(d)
+    assert s.response("my_metric_N") == 3.5
+    assert RunSummary(rupture_force_N=1.0).to_dict() == {"complete": True, "rupture_force_N": 1.0}
+
+
+def test_workers_below_one_is_a_one_line_error():
+    from tdem.errors import DataError
+
+    with pytest.raises(DataError, match=r"^--workers must be >= 1, got 0$"):
+        Executor(workers=0)
