@@ -5,12 +5,15 @@ overrides), so every result can be checked against the formula and the
 three ways of running against each other; no simulation runs here.
 """
 import json
+import shutil
 from pathlib import Path
 
 import pytest
 
 from tdem import io as tio
+from tdem.doe.study import DesignRun
 from tdem.loop.simcache import SimCache, scene_key
+from tdem.runs import key as runkey
 from tdem.runs.executor import Executor, RunResult
 from tdem.runs.key import runner_key
 from tdem.runs.spec import RunSpec
@@ -109,6 +112,70 @@ def test_a_stand_in_runner_never_answers_for_the_simulation():
         runner_key(key, counting_runner) != key
     assert SimCache("unused").key(SCENE, ["simulation.seed=1"]) == key == RunSpec("a", SCENE, ("simulation.seed=1",)).key()
 
+
+# --------------------------------------------------------------------------- the run key (issue 16)
+
+PARTICLE_SCENE = """\
+[simulation]
+duration = 0.01
+[materials.glass]
+density = 2800
+poisson = 0.2
+shear_modulus = 2.0e10
+[[interactions]]
+materials = ["glass", "glass"]
+restitution = 0.5
+static_friction = 0.3
+[[bodies]]
+kind = "particles"
+material = "glass"
+file = "packing.csv"
+[bond]
+normal_stiffness_per_area = 3.2e7
+shear_stiffness_per_area = 5.21e7
+critical_normal_stress = 1e6
+critical_shear_stress = 1e6
+disk_radius = 7.8e-4
+"""
+
+
+def _spec(scene, *overrides):
+    return RunSpec("r-001", str(scene), tuple(overrides))
+
+
+@pytest.fixture
+def particle_scene(tmp_path):
+    shutil.copy(Path(__file__).parent / "data" / "packing.csv", tmp_path / "packing.csv")
+    path = tmp_path / "particles.toml"
+    path.write_text(PARTICLE_SCENE)
+    return path
+
+
+def test_run_key_is_of_the_values_not_their_spelling(particle_scene, tmp_path):
+    key = _spec(particle_scene).key()
+    assert len(key) == 64
+    # the same values spelled with units, in the scene or as overrides: one run
+    spelled = tmp_path / "spelled.toml"
+    spelled.write_text(PARTICLE_SCENE.replace("= 3.2e7", '= "32000000 N/m^3"').replace("= 7.8e-4", '= "0.78 mm"'))
+    assert _spec(spelled).key() == key
+    assert _spec(particle_scene, "bond.normal_stiffness_per_area=32000000 N/m^3",
+                 "bond.disk_radius=0.78 mm").key() == key
+    assert _spec(particle_scene, "bond.normal_stiffness_per_area=3.3e7").key() != key
+    # one key for the DOE sweep and the loop's simulation cache
+    assert scene_key(spelled, []) == key == DesignRun("r", 1, "factorial", {}, {}, 1, str(spelled), ()).spec_hash()
+
+
+def test_run_key_changes_with_a_named_csv_file_and_the_code(particle_scene, monkeypatch):
+    key = _spec(particle_scene).key()
+    packing = particle_scene.parent / "packing.csv"
+    packing.write_text(packing.read_text().replace("0.002,0.0,0.002", "0.0025,0.0,0.002", 1))
+    moved = _spec(particle_scene).key()
+    assert moved != key
+    monkeypatch.setattr(runkey, "_CODE_HASH", "0" * 8)   # as if the engine had changed
+    assert _spec(particle_scene).key() != moved
+
+
+# --------------------------------------------------------------------------- the summary record
 
 def test_run_summary_round_trips_summary_json(tmp_path):
     text = PAPER_SUMMARY.read_text()
