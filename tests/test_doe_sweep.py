@@ -18,7 +18,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from tdem.doe import store as st
+from tdem.runs import store as st
 from tdem.doe.sweep import run_study
 from tdem.errors import DataError
 
@@ -74,7 +74,8 @@ def force_N(radius_m, mu, stiffness, seed):
     return 10 + 150 * (r_mm - 0.6) + 40 * (mu - 0.2) + 2e-7 * (stiffness - 3.2e7) + 0.1 * np.sin(seed)
 
 
-def analytic_runner(scene_path, out_dir, overrides):
+def analytic_runner(spec, out_dir):
+    overrides = spec.overrides
     v = parse_overrides(overrides)
     if v.get("interactions.0.static_friction", 0) > 0.79 and v.get("bond.disk_radius", 0) > 0.99e-3:
         raise ValueError("analytic runner refuses mu 0.8 with R 1.0 mm")
@@ -85,8 +86,8 @@ def analytic_runner(scene_path, out_dir, overrides):
             "n_bonds": 100, "n_bonds_broken": 5, "wall_time_s": 0.01, "complete": True}
 
 
-def ok_runner(scene_path, out_dir, overrides):
-    v = parse_overrides(overrides)
+def ok_runner(spec, out_dir):
+    v = parse_overrides(spec.overrides)
     seed = int(v["simulation.seed"])
     f = force_N(v["bond.disk_radius"], v["interactions.0.static_friction"], v["bond.normal_stiffness_per_area"], seed)
     return {"rupture_force_N": f, "rupture_displacement_mm": 3.0, "wall_time_s": 0.01, "complete": True}
@@ -189,9 +190,9 @@ def test_sigkill_mid_sweep_is_recoverable(study_file, tmp_path):
         sys.path.insert(0, {str(Path(__file__).parent)!r})
         from test_doe_sweep import ok_runner
         from tdem.doe.sweep import run_study
-        def slow(scene, out, ov):
+        def slow(spec, out):
             time.sleep(0.4)
-            return ok_runner(scene, out, ov)
+            return ok_runner(spec, out)
         run_study({str(study_file)!r}, {str(out)!r}, runner=slow, progress=False)
     """)
     proc = subprocess.Popen([sys.executable, "-c", script])
@@ -242,75 +243,8 @@ def test_other_study_in_same_folder_is_refused(study_file, tmp_path):
 
 # --------------------------------------------------------------------------- the run key (issue 16)
 
-PARTICLE_SCENE = """\
-[simulation]
-duration = 0.01
-[materials.glass]
-density = 2800
-poisson = 0.2
-shear_modulus = 2.0e10
-[[interactions]]
-materials = ["glass", "glass"]
-restitution = 0.5
-static_friction = 0.3
-[[bodies]]
-kind = "particles"
-material = "glass"
-file = "packing.csv"
-[bond]
-normal_stiffness_per_area = 3.2e7
-shear_stiffness_per_area = 5.21e7
-critical_normal_stress = 1e6
-critical_shear_stress = 1e6
-disk_radius = 7.8e-4
-"""
-
-
-def _spec(scene, *overrides):
-    from tdem.doe.study import RunSpec
-
-    return RunSpec("r-001", 1, "factorial", {}, {}, 1, str(scene), tuple(overrides))
-
-
-@pytest.fixture
-def particle_scene(tmp_path):
-    import shutil
-
-    shutil.copy(Path(__file__).parent / "data" / "packing.csv", tmp_path / "packing.csv")
-    path = tmp_path / "particles.toml"
-    path.write_text(PARTICLE_SCENE)
-    return path
-
-
-def test_run_key_is_of_the_values_not_their_spelling(particle_scene, tmp_path):
-    key = _spec(particle_scene).spec_hash()
-    assert len(key) == 64
-    # the same values spelled with units, in the scene or as overrides: one run
-    spelled = tmp_path / "spelled.toml"
-    spelled.write_text(PARTICLE_SCENE.replace("= 3.2e7", '= "32000000 N/m^3"').replace("= 7.8e-4", '= "0.78 mm"'))
-    assert _spec(spelled).spec_hash() == key
-    assert _spec(particle_scene, "bond.normal_stiffness_per_area=32000000 N/m^3",
-                 "bond.disk_radius=0.78 mm").spec_hash() == key
-    assert _spec(particle_scene, "bond.normal_stiffness_per_area=3.3e7").spec_hash() != key
-    # one key for the DOE sweep and the loop's simulation cache
-    from tdem.loop.simcache import scene_key
-    assert scene_key(spelled, []) == key
-
-
-def test_run_key_changes_with_a_named_csv_file_and_the_code(particle_scene, monkeypatch):
-    from tdem import runkey
-
-    key = _spec(particle_scene).spec_hash()
-    packing = particle_scene.parent / "packing.csv"
-    packing.write_text(packing.read_text().replace("0.002,0.0,0.002", "0.0025,0.0,0.002", 1))
-    moved = _spec(particle_scene).spec_hash()
-    assert moved != key
-    monkeypatch.setattr(runkey, "_CODE_HASH", "0" * 8)   # as if the engine had changed
-    assert _spec(particle_scene).spec_hash() != moved
-
-
 def test_resumed_sweep_refuses_results_of_another_engine(study_file, tmp_path, monkeypatch):
-    from tdem import runkey
+    from tdem.runs import key as runkey
 
     out = tmp_path / "out"
     run_study(study_file, out, runner=ok_runner, progress=False)
