@@ -26,7 +26,6 @@ from tdem.loop import effects as fx
 from tdem.loop import loop as lp
 from tdem.loop import report as rp
 from tdem.loop import synthetic as syn
-from tdem.loop.simcache import SimCache
 from tdem.runs.summary import RunSummary
 
 SCENE = "scenes/orss_mini.toml"
@@ -88,20 +87,10 @@ def _cache_folder():
     return _FOLDER[0]
 
 
-class FakeCache(SimCache):
-    """The loop's SimCache with the analytic runner injected, in a throwaway folder."""
-
-    runner_fn = staticmethod(analytic_runner)
-
-    def __init__(self, cache_dir=None, workers=1, log=None):
-        super().__init__(_cache_folder(), workers=1, runner=type(self).runner_fn)
-
-
 @pytest.fixture(autouse=True)
-def fake_simulator(monkeypatch, tmp_path_factory):
+def analytic_cache_folder(tmp_path_factory):
     if not _FOLDER:
         _FOLDER.append(str(tmp_path_factory.mktemp("analytic_cache")))
-    monkeypatch.setattr(lp, "SimCache", FakeCache)
 
 
 def specimens(planted=(), chain=(), seeds=range(11, 17), rng_seed=5, gain=None):
@@ -120,6 +109,9 @@ def specimens(planted=(), chain=(), seeds=range(11, 17), rng_seed=5, gain=None):
 
 def config(free="bond.normal_stiffness_per_area=3.5e7:6.0e7", **kw):
     kw.setdefault("null_replicates", 40)
+    kw.setdefault("runner", analytic_runner)       # the stand-in simulator, injected
+    kw.setdefault("cache_dir", _cache_folder())
+    kw.setdefault("workers", 1)
     return lp.LoopConfig(SCENE, [lp.parse_free(free)], candidates=CANDIDATES, levels=LEVELS,
                          seeds=(1, 2, 3, 4, 5, 6), level_seeds=2, holdout=1, base_overrides=(STOP,),
                          verify_runs=1, **kw)
@@ -238,11 +230,7 @@ def test_effect_is_withdrawn_when_the_simulated_check_disagrees(monkeypatch, tmp
         lie = cortex and _num(cortex[0].split("=", 1)[1]) != LEVELS["bond.cortex_stiffness_factor"][0]
         return analytic_runner(spec, out_dir, force_scale=3.0 if lie else 1.0)
 
-    class Liar(FakeCache):
-        runner_fn = staticmethod(lying_runner)
-
-    monkeypatch.setattr(lp, "SimCache", Liar)
-    res = run(specimens(planted=["bond.cortex_stiffness_factor=3"]))
+    res = run(specimens(planted=["bond.cortex_stiffness_factor=3"]), runner=lying_runner)
     rep = res.report
     assert rep["effect"] is None
     assert rep["withheld_effect"] == "cortex_stiffness"

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Dict, List, Optional, Tuple
+from typing import TYPE_CHECKING, Callable, Dict, List, Optional, Tuple
 
 if TYPE_CHECKING:
     from tdem.loop import catalogue as cat
@@ -48,3 +48,6 @@ class LoopConfig:
     null_replicates: int = 200                      # parametric-bootstrap replicates of the null gate
     null_seed: int = 0                              # their random numbers (the loop is reproducible)
     verify_gate: bool = True                        # the simulated check must confirm the effect
+    # what turns a run spec into a run (tdem.runs.executor.Runner); None: real simulations.
+    # The loop's statistics are tested on analytic runners through it (tests/test_loop_analytic.py)
+    runner: Optional[Callable] = None

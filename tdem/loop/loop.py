@@ -179,7 +179,7 @@ def simulate_design(cfg: LoopConfig, geo, grid, rupture_displacement_mm: float, 
     """Pick the candidates, run (or load) the surrogate's design simulations and build the surrogate."""
     cands = select_candidates(cfg, geo, rupture_displacement_mm, rupture_force_N)
     base, rows, sets = design(cfg, cands)
-    cache = SimCache(cfg.cache_dir or default_cache_dir(), workers=cfg.workers, log=log)
+    cache = SimCache(cfg.cache_dir or default_cache_dir(), workers=cfg.workers, log=log, runner=cfg.runner)
     log(f"surrogate: {len(sets)} design runs ({len(cfg.seeds)} seeds at the centre)")
     t_sim = time.perf_counter()
     sims = cache.simulate(cfg.scene_path, sets)
