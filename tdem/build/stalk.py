@@ -113,15 +113,11 @@ def _where(key: str) -> str:
 
 
 def _section_semi_axes(body: StalkBody):
-    if body.axes_m is not None:
-        return 0.5 * float(body.axes_m[0]), 0.5 * float(body.axes_m[1])
-    return 0.5 * float(body.diameter_m), 0.5 * float(body.diameter_m)
+    return body.semi_axes_m
 
 
 def _cortex_radius(body: StalkBody) -> float:
-    if body.cortex_radius_m is not None:
-        return float(body.cortex_radius_m)
-    return 0.5 * float(body.cortex_thickness_m)
+    return body.cortex_sphere_radius_m
 
 
 def cortex_ring_local(a: float, b: float, r3: float, n: int) -> np.ndarray:
@@ -153,62 +149,11 @@ def _parallel_point(a: float, b: float, depth: float, t) -> np.ndarray:
 
 
 def _validate(body: StalkBody) -> None:
-    a, b = _section_semi_axes(body)
-    r3 = _cortex_radius(body)
-    n = int(body.cortex_spheres_per_ring)
-    if n < 3:
-        raise SceneError(f"{_where('cortex_spheres_per_ring')}: {n} is too few; use at least 3")
-    if not r3 > 0.0:
-        raise SceneError(f"{_where('cortex_radius')}: the cortex sphere radius must be positive")
-    if body.ring_spacing_m <= 0.0:
-        raise SceneError(f"{_where('ring_spacing')}: must be positive")
-    if round(body.length_m / body.ring_spacing_m) < 1:
-        raise SceneError(
-            f"{_where('length')}: {body.length_m * 1e3:.4g} mm holds no cortex ring at "
-            f"ring_spacing = {body.ring_spacing_m * 1e3:.4g} mm; lengthen the stalk or shorten the spacing"
-        )
-    modes = (body.small, body.large)
-    if body.fraction_by not in ("number", "volume"):
-        raise SceneError(f"{_where('fraction_by')}: {body.fraction_by!r}; use 'number' or 'volume'")
-    for name, m in (("small", body.small), ("large", body.large)):
-        if not m.mean_radius_m > 0.0 or m.sd_radius_m < 0.0 or m.fraction < 0.0:
-            raise SceneError(f"{_where(name)}: mean radius must be positive, sd and fraction not negative")
-        if m.mean_radius_m - 3.0 * m.sd_radius_m <= 0.0:
-            raise SceneError(
-                f"{_where(name + '.sd_radius')}: mean - 3 sd must stay positive "
-                f"(mean {m.mean_radius_m * 1e3:.4g} mm, sd {m.sd_radius_m * 1e3:.4g} mm)"
-            )
-    problem = body.pith_fraction_error()   # the loader's rule, so both accept the same scenes
+    """The stalk's own rules (:meth:`StalkBody.problem`), which the loader applies too, so a
+    stalk built from Python is held to what a scene file is."""
+    problem = body.problem()
     if problem:
-        raise SceneError(f"{_where('pith')}: {problem}")
-    r_big = max(m.mean_radius_m + 3.0 * m.sd_radius_m for m in modes if m.fraction > 0.0)
-    pith_half_width = min(a, b) - 2.0 * r3
-    if pith_half_width < 2.0 * r_big or body.length_m < 4.0 * r_big:
-        raise SceneError(
-            f"{_where('cortex_thickness')}: the pith (half width {pith_half_width * 1e3:.4g} mm, "
-            f"length {body.length_m * 1e3:.4g} mm) is too small for pith spheres up to "
-            f"{r_big * 1e3:.4g} mm; thin the cortex or use smaller pith spheres"
-        )
-    if a != b:
-        rc = min(a, b) ** 2 / max(a, b)
-        if 2.0 * r3 + r_big >= rc:
-            raise SceneError(
-                f"{_where('axes')}: the ellipse is too flat for the cortex (its sharpest curvature radius "
-                f"is {rc * 1e3:.4g} mm, below the cortex plus a pith sphere); use rounder axes"
-            )
-    if _into_cortex(body) and body.packing != "compressed":
-        raise SceneError(f"{_where('pith.into_cortex')}: a pith that reaches into the cortex is built by "
-                         "packing = \"compressed\" only; set that too, or remove into_cortex")
-    if body.release_to_rest and body.packing != "compressed":
-        raise SceneError(f"{_where('pith.release_to_rest')}: only a compressed pith is pre-loaded and needs "
-                         "releasing; set packing = \"compressed\" too, or remove release_to_rest")
-    if body.packing == "compressed" and a != b:
-        raise SceneError(f"{_where('pith.packing')}: the compressed pith is built for circular sections only; "
-                         "give diameter instead of axes, or use packing = \"overlap_free\"")
-    if not 0.0 < body.target_solid_fraction < 1.0:
-        raise SceneError(f"{_where('target_solid_fraction')}: must lie in (0, 1)")
-    if not body.overlap_tolerance > 0.0:
-        raise SceneError(f"{_where('overlap_tolerance')}: must be positive")
+        raise SceneError(f"{_where(problem[0])}: {problem[1]}")
 
 
 def _key_inputs(body: StalkBody, seed: int) -> dict:
@@ -256,7 +201,7 @@ def _draw_counted(rng, body: StalkBody):
 
 
 def _into_cortex(body: StalkBody) -> bool:
-    return body.packing == "compressed" if body.into_cortex is None else bool(body.into_cortex)
+    return body.pith_into_cortex
 
 
 def _target_pith_volume(body: StalkBody, a: float, b: float, inner: PithRegion) -> float:
@@ -469,8 +414,6 @@ def build_stalk(
     """
     t0 = time.perf_counter()
     _validate(body)
-    if body.axis not in ("x", "y", "z"):
-        raise SceneError(f"{_where('axis')}: {body.axis!r}; use 'x', 'y' or 'z'")
     def grow():
         return _build_local(body, seed, progress)
 
