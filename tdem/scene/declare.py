@@ -209,26 +209,29 @@ def field_default(f: dataclasses.Field):
     return _NO_DEFAULT
 
 
-def _node(f: dataclasses.Field, spec: _Spec) -> Node:
+def _node(f: dataclasses.Field, spec: _Spec, defaults) -> Node:
     if spec.kind == "table":
-        return table_of(spec.item, spec.title, spec.doc)
+        # a sub-table's keys default to the fields of the field's default (StalkBody.small)
+        default = field_default(f) if defaults is None else getattr(defaults, f.name)
+        return table_of(spec.item, spec.title, spec.doc, None if default is _NO_DEFAULT else default)
     if spec.kind == "map":
         return MapOf(table_of(spec.item, spec.title, spec.doc))
     if spec.kind == "array":
         if isinstance(spec.item, Mapping):
             return ArrayOf(Variants({k: table_of(cls, spec.title, spec.doc) for k, cls in spec.item.items()}))
         return ArrayOf(table_of(spec.item, spec.title, spec.doc))
-    default = field_default(f)
+    default = field_default(f) if defaults is None else getattr(defaults, f.name)
     required = spec.required if spec.required is not None else default is _NO_DEFAULT
     return Key(f.name, spec.kind, spec.unit, spec.range, required, spec.choices, spec.length, spec.doc,
                None if default is _NO_DEFAULT else default)
 
 
-def table_of(cls, title: str = "", doc: str = "") -> Table:
+def table_of(cls, title: str = "", doc: str = "", defaults=None) -> Table:
     """The TOML table a declared dataclass is read from, keys in field order.
 
     A :class:`Group` puts its fields into a sub-table, placed where its first
-    field stands.
+    field stands. ``defaults``: an instance whose values are the keys' defaults
+    (a sub-table's default), instead of the fields' own.
     """
     keys: Dict[str, Node] = {}
     groups: Dict[str, Dict[str, Node]] = {}
@@ -236,7 +239,7 @@ def table_of(cls, title: str = "", doc: str = "") -> Table:
         spec = spec_of(f)
         if spec is None:
             continue
-        node = _node(f, spec)
+        node = _node(f, spec, defaults)
         key = spec.key or f.name
         if spec.group is None:
             keys[key] = node

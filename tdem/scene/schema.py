@@ -393,8 +393,8 @@ class OutputConfig:
                                             "the peak force after a peak marks rupture", RUPTURE_DROP_FRACTION)
     quasi_static_warning_ratio: float = quantity("dimensionless", POSITIVE, "warn when peak kinetic energy / "
                                                  "platen work exceeds this", 0.05)
-    snapshots: int = integer(NON_NEGATIVE, "particle snapshots written over the run", 0)
-    vtk: int = integer(NON_NEGATIVE, "VTK files written over the run", 0)
+    snapshots: int = integer(NON_NEGATIVE, "snapshots saved over the run for `tdem view RUN_DIR` (--snapshots)", 0)
+    vtk: int = integer(NON_NEGATIVE, "VTU snapshots and a .pvd series written over the run for ParaView (--vtk)", 0)
 
 
 CALIBRATION = Group("calibration", "[calibration]", "what a calibration or `tdem loop` fits by default")
