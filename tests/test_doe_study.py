@@ -108,3 +108,16 @@ def test_good_minimal_study(tmp_path):
     p.write_text(GOOD)
     s = load_study(p)
     assert len(s.runs()) == 8 and s.responses == ("rupture_force_N",)
+
+
+@pytest.mark.parametrize("key, match", [
+    ("bond.disk_radiuss", r"'bond.disk_radiuss' is not a scene key"),
+    ("simulation.backend", "does not take a number"),
+])
+def test_factor_keys_are_checked_against_the_scene_declaration(tmp_path, key, match):
+    # issue 16: the factor's key is read off the same declaration as the loader and --set
+    p = tmp_path / "bad.toml"
+    p.write_text(GOOD.replace('key = "bond.disk_radius"', f'key = "{key}"'))
+    with pytest.raises(DataError, match=match) as e:
+        load_study(p)
+    assert "bad.toml" in str(e.value) and "\n" not in str(e.value)

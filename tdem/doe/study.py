@@ -36,7 +36,7 @@ from __future__ import annotations
 import math
 import re
 import tomllib
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence, Tuple
 
@@ -299,8 +299,25 @@ def load_study(path) -> Study:
     return study_from_doc(doc, path)
 
 
-def study_from_doc(doc: dict, path: Path) -> Study:
-    src = str(path)
+# [[factor]] keys, declared once: the unknown-key check and its message read this
+FACTOR_KEYS = {
+    "code": "short name used in designs, models and reports (letters and digits, a letter first)",
+    "name": "long name for reports",
+    "key": "scene key the factor overrides (docs/scene-keys.md), e.g. bond.disk_radius",
+    "unit": "unit of low, centre, high, step and base ('-' = dimensionless)",
+    "low": "actual value at coded -1",
+    "centre": "actual value at coded 0 (checked to be the midpoint of low and high)",
+    "high": "actual value at coded +1",
+    "step_coded": "with centre, instead of low and high: actual change per coded unit",
+    "vary": "false: held at centre, not part of the design",
+    "step": "path designs: actual change per path step",
+    "base": "path designs: actual value of step 0 (default low)",
+}
+_FACTOR_ALIASES = {"center": "centre"}
+
+
+def _study_table(doc: dict, path: Path, src: str) -> dict:
+    """The [study] table's values, checked; the scene path resolved against the study file."""
     st = doc.get("study")
     if not isinstance(st, dict):
         raise DataError(f"{src}: missing [study] table (with scene, responses)")
@@ -329,7 +346,12 @@ def study_from_doc(doc: dict, path: Path) -> Study:
     runits = st.get("response_units", {})
     if not isinstance(runits, dict):
         raise DataError(f"{src}: [study] response_units must be a table name = unit")
+    return {"name": str(st.get("name", path.stem)), "scene_path": str(scene_path), "responses": tuple(responses),
+            "seed": int(seed), "target": target, "fixed_overrides": tuple(fixed),
+            "response_units": {str(k): str(v) for k, v in runits.items()}}
 
+
+def _design_table(doc: dict, src: str) -> dict:
     design = doc.get("design")
     if not isinstance(design, dict) or "type" not in design:
         raise DataError(f"{src}: missing [design] table with type = one of {', '.join(DESIGN_TYPES)}")
@@ -345,58 +367,70 @@ def study_from_doc(doc: dict, path: Path) -> Study:
         cs = design["centre_seeds"]
         if not isinstance(cs, list) or not all(isinstance(s, int) and not isinstance(s, bool) for s in cs):
             raise DataError(f"{src}: [design] centre_seeds must be a list of integers")
+    return design
 
-    raw = doc.get("factor")
-    if not isinstance(raw, list) or not raw:
-        raise DataError(f"{src}: no [[factor]] tables; give at least one factor with code, key, unit, low, high")
-    factors = []
-    for i, ft in enumerate(raw):
-        where = f"{src}: [[factor]] #{i + 1}"
-        code = ft.get("code")
-        if not isinstance(code, str) or not _CODE_RE.match(code):
-            raise DataError(f"{where}: code must be letters/digits starting with a letter (e.g. 'A'), got {code!r}")
-        where += f" (code {code!r})"
-        key = ft.get("key")
-        if not isinstance(key, str) or "." not in key:
-            raise DataError(f"{where}: key must be the scene key it overrides, e.g. 'bond.disk_radius'")
-        if key in RESERVED_KEYS:
-            raise DataError(f"{where}: key {key!r} is set per run by the study (packing seed); it cannot be a factor")
-        unit = ft.get("unit", "-")
-        if not isinstance(unit, str):
-            raise DataError(f"{where}: unit must be a string such as 'mm' or '-'")
-        if _si_factor(unit) is None:
-            raise DataError(f"{where}: unit {unit!r} is not understood; use e.g. '-', 'mm', 'Pa', 'N/m^3'")
-        for k in ft:
-            if k not in ("code", "name", "key", "unit", "low", "centre", "center", "high", "step_coded",
-                         "vary", "step", "base"):
-                raise DataError(f"{where}: unknown key {k!r}; allowed: code, name, key, unit, low, centre, high, "
-                                f"step_coded, vary, step, base")
-        low = _num(where, ft, "low")
-        high = _num(where, ft, "high")
-        centre = _num(where, ft, "centre", _num(where, ft, "center"))
-        step_coded = _num(where, ft, "step_coded")
-        if low is not None and high is not None:
-            if not high > low:
-                raise DataError(f"{where}: high ({high} {unit}) must be greater than low ({low} {unit})")
-            mid = 0.5 * (low + high)
-            if centre is not None and not math.isclose(centre, mid, rel_tol=1e-6, abs_tol=1e-9 * (high - low)):
-                raise DataError(f"{where}: centre {centre} {unit} is not the midpoint {mid:g} {unit} of low and "
-                                f"high; the linear coding needs a symmetric range")
-            centre, half = mid, 0.5 * (high - low)
-        elif centre is not None and step_coded is not None:
-            if not step_coded > 0:
-                raise DataError(f"{where}: step_coded must be > 0 (actual change per coded unit)")
-            half = step_coded
-        else:
-            raise DataError(f"{where}: give low and high (actual values at coded -1 and +1), "
-                            f"or centre and step_coded")
-        vary = ft.get("vary", True)
-        if not isinstance(vary, bool):
-            raise DataError(f"{where}: vary must be true or false")
-        step = _num(where, ft, "step")
-        base = _num(where, ft, "base")
-        factors.append(Factor(code=code, key=key, unit=unit, centre=centre, half_range=half,
-                              name=str(ft.get("name", "")), vary=vary, step=step, base=base))
+
+def _factor_key(ft: dict, where: str) -> str:
+    """The scene key a factor overrides: declared in the scene schema, taking a number, not per-run."""
+    from tdem.scene.keys import numeric_key_problem
+
+    key = ft.get("key")
+    if not isinstance(key, str) or "." not in key:
+        raise DataError(f"{where}: key must be the scene key it overrides, e.g. 'bond.disk_radius'")
+    if key in RESERVED_KEYS:
+        raise DataError(f"{where}: key {key!r} is set per run by the study (packing seed); it cannot be a factor")
+    problem = numeric_key_problem(key)
+    if problem:
+        raise DataError(f"{where}: key {problem}")
+    return key
+
+
+def _coding(ft: dict, where: str, unit: str) -> Tuple[float, float]:
+    """(centre, actual change per coded unit) from low and high, or from centre and step_coded."""
+    low = _num(where, ft, "low")
+    high = _num(where, ft, "high")
+    centre = _num(where, ft, "centre", _num(where, ft, "center"))
+    step_coded = _num(where, ft, "step_coded")
+    if low is not None and high is not None:
+        if not high > low:
+            raise DataError(f"{where}: high ({high} {unit}) must be greater than low ({low} {unit})")
+        mid = 0.5 * (low + high)
+        if centre is not None and not math.isclose(centre, mid, rel_tol=1e-6, abs_tol=1e-9 * (high - low)):
+            raise DataError(f"{where}: centre {centre} {unit} is not the midpoint {mid:g} {unit} of low and "
+                            f"high; the linear coding needs a symmetric range")
+        return mid, 0.5 * (high - low)
+    if centre is not None and step_coded is not None:
+        if not step_coded > 0:
+            raise DataError(f"{where}: step_coded must be > 0 (actual change per coded unit)")
+        return centre, step_coded
+    raise DataError(f"{where}: give low and high (actual values at coded -1 and +1), "
+                    f"or centre and step_coded")
+
+
+def _factor(ft: dict, i: int, src: str) -> Factor:
+    where = f"{src}: [[factor]] #{i + 1}"
+    code = ft.get("code")
+    if not isinstance(code, str) or not _CODE_RE.match(code):
+        raise DataError(f"{where}: code must be letters/digits starting with a letter (e.g. 'A'), got {code!r}")
+    where += f" (code {code!r})"
+    key = _factor_key(ft, where)
+    unit = ft.get("unit", "-")
+    if not isinstance(unit, str):
+        raise DataError(f"{where}: unit must be a string such as 'mm' or '-'")
+    if _si_factor(unit) is None:
+        raise DataError(f"{where}: unit {unit!r} is not understood; use e.g. '-', 'mm', 'Pa', 'N/m^3'")
+    for k in ft:
+        if k not in FACTOR_KEYS and k not in _FACTOR_ALIASES:
+            raise DataError(f"{where}: unknown key {k!r}; allowed: {', '.join(FACTOR_KEYS)}")
+    centre, half = _coding(ft, where, unit)
+    vary = ft.get("vary", True)
+    if not isinstance(vary, bool):
+        raise DataError(f"{where}: vary must be true or false")
+    return Factor(code=code, key=key, unit=unit, centre=centre, half_range=half, name=str(ft.get("name", "")),
+                  vary=vary, step=_num(where, ft, "step"), base=_num(where, ft, "base"))
+
+
+def _check_factors(factors: Sequence[Factor], design: dict, src: str) -> None:
     codes = [f.code for f in factors]
     for c in codes:
         if codes.count(c) > 1:
@@ -410,27 +444,17 @@ def study_from_doc(doc: dict, path: Path) -> Study:
             if f.vary and f.step is None:
                 raise DataError(f"{src}: factor {f.code!r} varies along the path but has no step; give step "
                                 f"(actual change per path step, in {f.unit}) or vary = false")
-    study = Study(name=str(st.get("name", path.stem)), scene_path=str(scene_path), factors=tuple(factors),
-                  design=design, responses=tuple(responses), seed=int(seed), target=target,
-                  fixed_overrides=tuple(fixed), source=src, response_units={str(k): str(v) for k, v in runits.items()})
-    study.runs()   # surfaces design errors (too many factors, bad alpha) at load time
-    return study
 
 
-def derive_ccd_study(template: Study, coding: Dict[str, Tuple[float, float]], held: Sequence[Factor] = (),
-                     name: Optional[str] = None) -> Study:
-    """The template CCD study with its varied factors re-coded: coding[code] = (centre, half_range)."""
-    factors = []
-    for f in template.factors:
-        if f.code in coding:
-            c, h = coding[f.code]
-            factors.append(replace(f, centre=float(c), half_range=float(h), vary=True, step=None, base=None))
-        elif f.vary:
-            factors.append(replace(f, vary=False))
-        else:
-            factors.append(f)
-    known = {f.code for f in factors}
-    for h in held:
-        if h.code not in known:
-            factors.append(replace(h, vary=False))
-    return replace(template, factors=tuple(factors), name=name or template.name)
+def study_from_doc(doc: dict, path: Path) -> Study:
+    src = str(path)
+    study = _study_table(doc, path, src)
+    design = _design_table(doc, src)
+    raw = doc.get("factor")
+    if not isinstance(raw, list) or not raw:
+        raise DataError(f"{src}: no [[factor]] tables; give at least one factor with code, key, unit, low, high")
+    factors = tuple(_factor(ft, i, src) for i, ft in enumerate(raw))
+    _check_factors(factors, design, src)
+    result = Study(factors=factors, design=design, source=src, **study)
+    result.runs()   # surfaces design errors (too many factors, bad alpha) at load time
+    return result

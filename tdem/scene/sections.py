@@ -17,7 +17,7 @@ from tdem.errors import SceneError
 from tdem.scene.convert import Context, join, read_table, short
 from tdem.scene.declare import fields_of
 from tdem.scene.files import file_where, read_bonds, read_particle_file
-from tdem.scene.keys import BOND, CALIBRATION, PARTICLES, PITH, PITH_MODE, STALK, WALL
+from tdem.scene.keys import BOND, CALIBRATION, PARTICLES, PITH, PITH_MODE, STALK, WALL, scene_key
 from tdem.scene.overrides import document_value
 from tdem.scene.schema import BondConfig, ParticleBody, PithMode, StalkBody, Wall
 
@@ -196,6 +196,8 @@ def calibration_free(raw, document: dict, ctx: Context) -> Tuple[str, ...]:
                 number = None
         if isinstance(number, bool) or not isinstance(number, (int, float)):
             why = "the scene does not set it" if value is None else f"its value {short(value)} is not a number"
+            if value is None and scene_key(key) is None:
+                why += " and it is not a scene key (docs/scene-keys.md lists them)"
             raise ctx.fail(f"calibration.free.{k}", f"{key!r} cannot be fitted: {why}; list keys the "
                            "scene sets to a number or a quantity, e.g. \"bond.normal_stiffness_per_area\"")
     if len(set(keys)) != len(keys):
