@@ -22,85 +22,86 @@ from tdem.scene.overrides import document_value
 from tdem.scene.schema import BondConfig, ParticleBody, PithMode, StalkBody, Wall
 
 
+def _spheres_from_file(values: dict, path: str, ctx: Context) -> dict:
+    """The spheres of ``file = "..."``: arrays, per-row materials and line numbers; may set values["material"]."""
+    source_file = values["file"]
+    if not isinstance(source_file, str) or not source_file:
+        raise ctx.fail(join(path, "file"), f"{source_file!r} is not a file name")
+    extra = [k for k in ("positions", "radii", "velocities", "angular_velocities") if k in values]
+    if extra:
+        raise ctx.fail(join(path, "file"), f"give particles either in a file or inline, not both "
+                                           f"(remove {', '.join(extra)} or file)")
+    file_path = ctx.base_dir / source_file
+    data = read_particle_file(file_path, join(path, "file"), ctx)
+    cols = data["values"]
+    lines = data["lines"]
+    materials = data["materials"]
+    if materials is not None:
+        default = values.get("material")
+        for k, name in enumerate(materials):
+            if not name:
+                if default is None:
+                    raise SceneError(f"{file_where(ctx, join(path, 'file'), file_path, lines[k])}: "
+                                     f"empty material and the body has no material key")
+                materials[k] = default
+        values.setdefault("material", materials[0])
+        materials = tuple(materials)
+    return {"positions": np.column_stack([cols["x"], cols["y"], cols["z"]]), "radii": cols["radius"],
+            "velocities": np.column_stack([cols[c] for c in ("vx", "vy", "vz")]) if "vx" in cols else None,
+            "spins": np.column_stack([cols[c] for c in ("wx", "wy", "wz")]) if "wx" in cols else None,
+            "lines": lines, "materials": materials, "source": str(file_path)}
+
+
+def _spheres_inline(values: dict, path: str, ctx: Context) -> dict:
+    if "positions" not in values or "radii" not in values:
+        missing = "radii" if "positions" in values else "positions"
+        raise SceneError(f"missing required key '{join(path, missing)}' in {ctx.file}; a particles body "
+                         f"needs positions and radii, or file = \"packing.csv\"")
+    positions = np.asarray(values["positions"], dtype=float).reshape(-1, 3)
+    radii = np.asarray(values["radii"], dtype=float)
+    if len(positions) == 0:
+        raise ctx.fail(join(path, "positions"), "is empty; give at least one particle")
+    if len(radii) != len(positions):
+        raise ctx.fail(join(path, "radii"), f"has {len(radii)} values but positions has {len(positions)}")
+    rates = {}
+    for key, name in (("velocities", "velocities"), ("angular_velocities", "spins")):
+        rates[name] = None
+        if key in values:
+            rates[name] = np.asarray(values[key], dtype=float).reshape(-1, 3)
+            if len(rates[name]) != len(positions):
+                raise ctx.fail(join(path, key), f"has {len(rates[name])} rows but positions has {len(positions)}")
+    return {"positions": positions, "radii": radii, **rates, "lines": None, "materials": None, "source": None}
+
+
+def _vectors(arr):
+    return None if arr is None else tuple(tuple(float(v) for v in row) for row in arr)
+
+
 def build_particles(raw: dict, path: str, ctx: Context, has_bond: bool):
+    """The body, and (positions, radii, file line numbers, file name) for the wall checks."""
     values = read_table(raw, PARTICLES, path, ctx)
-    inline = [k for k in ("positions", "radii") if k in values]
-    source_file = values.get("file")
-    lines = None
-    if source_file is not None:
-        if not isinstance(source_file, str) or not source_file:
-            raise ctx.fail(join(path, "file"), f"{source_file!r} is not a file name")
-        if inline or "velocities" in values or "angular_velocities" in values:
-            extra = inline + [k for k in ("velocities", "angular_velocities") if k in values]
-            raise ctx.fail(join(path, "file"), f"give particles either in a file or inline, not both "
-                                                f"(remove {', '.join(extra)} or file)")
-        file_path = ctx.base_dir / source_file
-        data = read_particle_file(file_path, join(path, "file"), ctx)
-        cols = data["values"]
-        positions = np.column_stack([cols["x"], cols["y"], cols["z"]])
-        radii = cols["radius"]
-        velocities = np.column_stack([cols[c] for c in ("vx", "vy", "vz")]) if "vx" in cols else None
-        spins = np.column_stack([cols[c] for c in ("wx", "wy", "wz")]) if "wx" in cols else None
-        lines = data["lines"]
-        materials = data["materials"]
-        if materials is not None:
-            default = values.get("material")
-            for k, name in enumerate(materials):
-                if not name:
-                    if default is None:
-                        raise SceneError(f"{file_where(ctx, join(path, 'file'), file_path, lines[k])}: "
-                                         f"empty material and the body has no material key")
-                    materials[k] = default
-            values.setdefault("material", materials[0])
-            materials = tuple(materials)
-        source = str(file_path)
-    else:
-        if len(inline) != 2:
-            missing = "radii" if "positions" in values else "positions"
-            raise SceneError(f"missing required key '{join(path, missing)}' in {ctx.file}; a particles body "
-                             f"needs positions and radii, or file = \"packing.csv\"")
-        positions = np.asarray(values["positions"], dtype=float).reshape(-1, 3)
-        radii = np.asarray(values["radii"], dtype=float)
-        if len(positions) == 0:
-            raise ctx.fail(join(path, "positions"), "is empty; give at least one particle")
-        if len(radii) != len(positions):
-            raise ctx.fail(join(path, "radii"), f"has {len(radii)} values but positions has {len(positions)}")
-        velocities = spins = None
-        for key in ("velocities", "angular_velocities"):
-            if key in values:
-                arr = np.asarray(values[key], dtype=float).reshape(-1, 3)
-                if len(arr) != len(positions):
-                    raise ctx.fail(join(path, key), f"has {len(arr)} rows but positions has {len(positions)}")
-                if key == "velocities":
-                    velocities = arr
-                else:
-                    spins = arr
-        materials = None
-        source = None
+    spheres = (_spheres_from_file if values.get("file") is not None else _spheres_inline)(values, path, ctx)
     if "material" not in values:
         raise SceneError(f"missing required key '{join(path, 'material')}' in {ctx.file}; expected a material name")
     bonds = None
     if "bonds" in values:
         if not has_bond:
             raise ctx.fail(join(path, "bonds"), "bonds are listed but the scene has no [bond] table with their "
-                                                 "stiffness and strength")
-        bonds = read_bonds(values["bonds"], len(radii), join(path, "bonds"), ctx)
-
-    def vectors(arr):
-        return None if arr is None else tuple(tuple(float(v) for v in row) for row in arr)
-
+                                                "stiffness and strength")
+        bonds = read_bonds(values["bonds"], len(spheres["radii"]), join(path, "bonds"), ctx)
+    source = spheres["source"]
     body = ParticleBody(
         kind="particles",
         material=values["material"],
-        positions_m=vectors(positions),
-        radii_m=tuple(float(r) for r in radii),
-        velocities_m_per_s=vectors(velocities),
-        angular_velocities_rad_per_s=vectors(spins),
-        materials=materials,
+        positions_m=_vectors(spheres["positions"]),
+        radii_m=tuple(float(r) for r in spheres["radii"]),
+        velocities_m_per_s=_vectors(spheres["velocities"]),
+        angular_velocities_rad_per_s=_vectors(spheres["spins"]),
+        materials=spheres["materials"],
         bonds=bonds,
         source_file=source,
     )
-    return body, (positions, radii, lines, Path(source).name if source else None)
+    return body, (spheres["positions"], spheres["radii"], spheres["lines"], Path(source).name if source else None)
 
 
 def build_stalk(raw: dict, path: str, ctx: Context) -> StalkBody:
