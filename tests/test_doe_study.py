@@ -121,3 +121,15 @@ def test_factor_keys_are_checked_against_the_scene_declaration(tmp_path, key, ma
     with pytest.raises(DataError, match=match) as e:
         load_study(p)
     assert "bad.toml" in str(e.value) and "\n" not in str(e.value)
+
+
+@pytest.mark.parametrize("edit, match", [
+    (lambda s: s.replace('scene = "s.toml"', 'scene = "s.toml"\nresponse = "peak_N"'), r"\[study\]: unknown key 'response'"),
+    (lambda s: s.replace('runs = 8', 'runs = 8\ncentre_point = 2'), r"\[design\]: unknown key 'centre_point'"),
+])
+def test_misspelt_study_and_design_keys_are_refused(tmp_path, edit, match):
+    # they were silently ignored: a [design] centre_point = 2 ran no centre points
+    p = tmp_path / "bad.toml"
+    p.write_text(edit(GOOD))
+    with pytest.raises(DataError, match=match):
+        load_study(p)

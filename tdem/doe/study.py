@@ -299,7 +299,28 @@ def load_study(path) -> Study:
     return study_from_doc(doc, path)
 
 
-# [[factor]] keys, declared once: the unknown-key check and its message read this
+# The study file's keys, declared once: the unknown-key checks and their messages read these.
+STUDY_KEYS = {
+    "name": "study name (default: the file's stem)",
+    "scene": "scene file, relative to the study file",
+    "responses": "summary.json keys to model, e.g. rupture_force_N",
+    "seed": "packing seed (simulation.seed) of every non-centre run",
+    "target": "target of the first response, in its unit",
+    "set": "fixed --set overrides for every run",
+    "response_units": "units of responses whose name has no unit suffix, name = unit",
+}
+DESIGN_KEYS = {
+    "type": "one of " + ", ".join(DESIGN_TYPES),
+    "runs": "plackett_burman: number of runs (default: the smallest for the factors)",
+    "centre_points": "replicated centre runs, each with its own packing seed",
+    "centre_seeds": "packing seeds of the centre points (default seed, seed + 1, ...)",
+    "n_steps": "path: steps after the base point",
+    "alpha": "central_composite: axial distance, a number, 'rotatable' (default) or 'face'",
+    "kind": "central_composite: circumscribed (default), inscribed or face_centred",
+    "from_screening": "path (tdem calibrate): derive the path from the screening study",
+    "key_factor": "path from screening: the factor that moves key_step_coded per step (default: largest |t|)",
+    "key_step_coded": "path from screening: coded step of the key factor (default 0.25)",
+}
 FACTOR_KEYS = {
     "code": "short name used in designs, models and reports (letters and digits, a letter first)",
     "name": "long name for reports",
@@ -316,6 +337,12 @@ FACTOR_KEYS = {
 _FACTOR_ALIASES = {"center": "centre"}
 
 
+def _check_keys(table: dict, declared: Dict[str, str], where: str, aliases=()) -> None:
+    for k in table:
+        if k not in declared and k not in aliases:
+            raise DataError(f"{where}: unknown key {k!r}; allowed: {', '.join(declared)}")
+
+
 def _study_table(doc: dict, path: Path, src: str) -> dict:
     """The [study] table's values, checked; the scene path resolved against the study file."""
     st = doc.get("study")
@@ -325,6 +352,7 @@ def _study_table(doc: dict, path: Path, src: str) -> dict:
     for k in doc:
         if k not in allowed_top:
             raise DataError(f"{src}: unknown top-level key {k!r}; allowed: [study], [design], [[factor]]")
+    _check_keys(st, STUDY_KEYS, f"{src}: [study]")
     scene = st.get("scene")
     if not isinstance(scene, str) or not scene:
         raise DataError(f"{src}: [study] scene must be the path of a scene file (relative to the study file)")
@@ -357,6 +385,7 @@ def _design_table(doc: dict, src: str) -> dict:
         raise DataError(f"{src}: missing [design] table with type = one of {', '.join(DESIGN_TYPES)}")
     if design["type"] not in DESIGN_TYPES:
         raise DataError(f"{src}: [design] type {design['type']!r} is unknown; allowed: {', '.join(DESIGN_TYPES)}")
+    _check_keys(design, DESIGN_KEYS, f"{src}: [design]")
     design = dict(design)
     for k in ("runs", "centre_points", "n_steps"):
         if k in design and (isinstance(design[k], bool) or not isinstance(design[k], int) or design[k] < 0):
@@ -419,9 +448,7 @@ def _factor(ft: dict, i: int, src: str) -> Factor:
         raise DataError(f"{where}: unit must be a string such as 'mm' or '-'")
     if _si_factor(unit) is None:
         raise DataError(f"{where}: unit {unit!r} is not understood; use e.g. '-', 'mm', 'Pa', 'N/m^3'")
-    for k in ft:
-        if k not in FACTOR_KEYS and k not in _FACTOR_ALIASES:
-            raise DataError(f"{where}: unknown key {k!r}; allowed: {', '.join(FACTOR_KEYS)}")
+    _check_keys(ft, FACTOR_KEYS, where, _FACTOR_ALIASES)
     centre, half = _coding(ft, where, unit)
     vary = ft.get("vary", True)
     if not isinstance(vary, bool):
