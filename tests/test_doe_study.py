@@ -124,7 +124,8 @@ def test_factor_keys_are_checked_against_the_scene_declaration(tmp_path, key, ma
 
 
 @pytest.mark.parametrize("edit, match", [
-    (lambda s: s.replace('scene = "s.toml"', 'scene = "s.toml"\nresponse = "peak_N"'), r"\[study\]: unknown key 'response'"),
+    (lambda s: s.replace('scene = "s.toml"', 'scene = "s.toml"\nresponse = "peak_N"'),
+     r"\[study\]: unknown key 'response'"),
     (lambda s: s.replace('runs = 8', 'runs = 8\ncentre_point = 2'), r"\[design\]: unknown key 'centre_point'"),
 ])
 def test_misspelt_study_and_design_keys_are_refused(tmp_path, edit, match):

@@ -387,14 +387,8 @@ def _geometry_info(body, position, radius, region_id, mode, region, a, b, r3, n_
 
 def _to_global(local: np.ndarray, body: StalkBody) -> np.ndarray:
     centred = local - np.array([0.0, 0.0, 0.5 * body.length_m])
-    if body.axis == "z":
-        g = centred
-    elif body.axis == "x":
-        g = centred[:, [2, 0, 1]]
-    elif body.axis == "y":
-        g = centred[:, [1, 2, 0]]
-    else:
-        raise SceneError(f"{_where('axis')}: {body.axis!r}; use 'x', 'y' or 'z'")
+    # the axis is one of the three (StalkBody.problem, asked by _validate)
+    g = centred[:, {"z": [0, 1, 2], "x": [2, 0, 1], "y": [1, 2, 0]}[body.axis]]
     return np.ascontiguousarray(g + np.asarray(body.center_m, dtype=np.float64))
 
 
