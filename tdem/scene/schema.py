@@ -358,7 +358,8 @@ class BondConfig:
         a value other than the default as given.
         """
         if given is None:
-            given = {"contact_radius_factor"} if self.contact_radius_factor != 1.1 else set()
+            default = type(self).contact_radius_factor   # the declared default (a dataclass class attribute)
+            given = {"contact_radius_factor"} if self.contact_radius_factor != default else set()
         if (self.disk_radius_m is None) == (self.disk_radius_scale is None):
             return "", ("give exactly one of disk_radius (fixed, e.g. \"0.78 mm\") or "
                         "disk_radius_scale (times the smaller radius)")
