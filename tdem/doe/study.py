@@ -38,7 +38,7 @@ import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, List, Optional, Tuple
+from typing import Dict, List, Optional, Sequence, Tuple
 
 from tdem.doe import designs
 from tdem.errors import DataError
@@ -285,55 +285,6 @@ def _num(where: str, tbl: dict, key: str, default=None, required=False):
     return float(v)
 
 
-def _factor_from_table(where: str, ft: dict) -> Factor:
-    """One [[factor]] table, checked: its coding (centre, half range) from low/high or centre/step_coded."""
-    code = ft.get("code")
-    if not isinstance(code, str) or not _CODE_RE.match(code):
-        raise DataError(f"{where}: code must be letters/digits starting with a letter (e.g. 'A'), got {code!r}")
-    where += f" (code {code!r})"
-    key = ft.get("key")
-    if not isinstance(key, str) or "." not in key:
-        raise DataError(f"{where}: key must be the scene key it overrides, e.g. 'bond.disk_radius'")
-    if key in RESERVED_KEYS:
-        raise DataError(f"{where}: key {key!r} is set per run by the study (packing seed); it cannot be a factor")
-    unit = ft.get("unit", "-")
-    if not isinstance(unit, str):
-        raise DataError(f"{where}: unit must be a string such as 'mm' or '-'")
-    if _si_factor(unit) is None:
-        raise DataError(f"{where}: unit {unit!r} is not understood; use e.g. '-', 'mm', 'Pa', 'N/m^3'")
-    for k in ft:
-        if k not in ("code", "name", "key", "unit", "low", "centre", "center", "high", "step_coded",
-                     "vary", "step", "base"):
-            raise DataError(f"{where}: unknown key {k!r}; allowed: code, name, key, unit, low, centre, high, "
-                            f"step_coded, vary, step, base")
-    low = _num(where, ft, "low")
-    high = _num(where, ft, "high")
-    centre = _num(where, ft, "centre", _num(where, ft, "center"))
-    step_coded = _num(where, ft, "step_coded")
-    if low is not None and high is not None:
-        if not high > low:
-            raise DataError(f"{where}: high ({high} {unit}) must be greater than low ({low} {unit})")
-        mid = 0.5 * (low + high)
-        if centre is not None and not math.isclose(centre, mid, rel_tol=1e-6, abs_tol=1e-9 * (high - low)):
-            raise DataError(f"{where}: centre {centre} {unit} is not the midpoint {mid:g} {unit} of low and "
-                            f"high; the linear coding needs a symmetric range")
-        centre, half = mid, 0.5 * (high - low)
-    elif centre is not None and step_coded is not None:
-        if not step_coded > 0:
-            raise DataError(f"{where}: step_coded must be > 0 (actual change per coded unit)")
-        half = step_coded
-    else:
-        raise DataError(f"{where}: give low and high (actual values at coded -1 and +1), "
-                        f"or centre and step_coded")
-    vary = ft.get("vary", True)
-    if not isinstance(vary, bool):
-        raise DataError(f"{where}: vary must be true or false")
-    step = _num(where, ft, "step")
-    base = _num(where, ft, "base")
-    return Factor(code=code, key=key, unit=unit, centre=centre, half_range=half,
-                  name=str(ft.get("name", "")), vary=vary, step=step, base=base)
-
-
 def load_study(path) -> Study:
     path = Path(path)
     try:
@@ -345,8 +296,52 @@ def load_study(path) -> Study:
     return study_from_doc(doc, path)
 
 
-def study_from_doc(doc: dict, path: Path) -> Study:
-    src = str(path)
+# The study file's keys, declared once: the unknown-key checks and their messages read these.
+STUDY_KEYS = {
+    "name": "study name (default: the file's stem)",
+    "scene": "scene file, relative to the study file",
+    "responses": "summary.json keys to model, e.g. rupture_force_N",
+    "seed": "packing seed (simulation.seed) of every non-centre run",
+    "target": "target of the first response, in its unit",
+    "set": "fixed --set overrides for every run",
+    "response_units": "units of responses whose name has no unit suffix, name = unit",
+}
+DESIGN_KEYS = {
+    "type": "one of " + ", ".join(DESIGN_TYPES),
+    "runs": "plackett_burman: number of runs (default: the smallest for the factors)",
+    "centre_points": "replicated centre runs, each with its own packing seed",
+    "centre_seeds": "packing seeds of the centre points (default seed, seed + 1, ...)",
+    "n_steps": "path: steps after the base point",
+    "alpha": "central_composite: axial distance, a number, 'rotatable' (default) or 'face'",
+    "kind": "central_composite: circumscribed (default), inscribed or face_centred",
+    "from_screening": "path (tdem calibrate): derive the path from the screening study",
+    "key_factor": "path from screening: the factor that moves key_step_coded per step (default: largest |t|)",
+    "key_step_coded": "path from screening: coded step of the key factor (default 0.25)",
+}
+FACTOR_KEYS = {
+    "code": "short name used in designs, models and reports (letters and digits, a letter first)",
+    "name": "long name for reports",
+    "key": "scene key the factor overrides (docs/scene-keys.md), e.g. bond.disk_radius",
+    "unit": "unit of low, centre, high, step and base ('-' = dimensionless)",
+    "low": "actual value at coded -1",
+    "centre": "actual value at coded 0 (checked to be the midpoint of low and high)",
+    "high": "actual value at coded +1",
+    "step_coded": "with centre, instead of low and high: actual change per coded unit",
+    "vary": "false: held at centre, not part of the design",
+    "step": "path designs: actual change per path step",
+    "base": "path designs: actual value of step 0 (default low)",
+}
+_FACTOR_ALIASES = {"center": "centre"}
+
+
+def _check_keys(table: dict, declared: Dict[str, str], where: str, aliases=()) -> None:
+    for k in table:
+        if k not in declared and k not in aliases:
+            raise DataError(f"{where}: unknown key {k!r}; allowed: {', '.join(declared)}")
+
+
+def _study_table(doc: dict, path: Path, src: str) -> dict:
+    """The [study] table's values, checked; the scene path resolved against the study file."""
     st = doc.get("study")
     if not isinstance(st, dict):
         raise DataError(f"{src}: missing [study] table (with scene, responses)")
@@ -354,6 +349,7 @@ def study_from_doc(doc: dict, path: Path) -> Study:
     for k in doc:
         if k not in allowed_top:
             raise DataError(f"{src}: unknown top-level key {k!r}; allowed: [study], [design], [[factor]]")
+    _check_keys(st, STUDY_KEYS, f"{src}: [study]")
     scene = st.get("scene")
     if not isinstance(scene, str) or not scene:
         raise DataError(f"{src}: [study] scene must be the path of a scene file (relative to the study file)")
@@ -375,12 +371,18 @@ def study_from_doc(doc: dict, path: Path) -> Study:
     runits = st.get("response_units", {})
     if not isinstance(runits, dict):
         raise DataError(f"{src}: [study] response_units must be a table name = unit")
+    return {"name": str(st.get("name", path.stem)), "scene_path": str(scene_path), "responses": tuple(responses),
+            "seed": int(seed), "target": target, "fixed_overrides": tuple(fixed),
+            "response_units": {str(k): str(v) for k, v in runits.items()}}
 
+
+def _design_table(doc: dict, src: str) -> dict:
     design = doc.get("design")
     if not isinstance(design, dict) or "type" not in design:
         raise DataError(f"{src}: missing [design] table with type = one of {', '.join(DESIGN_TYPES)}")
     if design["type"] not in DESIGN_TYPES:
         raise DataError(f"{src}: [design] type {design['type']!r} is unknown; allowed: {', '.join(DESIGN_TYPES)}")
+    _check_keys(design, DESIGN_KEYS, f"{src}: [design]")
     design = dict(design)
     for k in ("runs", "centre_points", "n_steps"):
         if k in design and (isinstance(design[k], bool) or not isinstance(design[k], int) or design[k] < 0):
@@ -391,11 +393,68 @@ def study_from_doc(doc: dict, path: Path) -> Study:
         cs = design["centre_seeds"]
         if not isinstance(cs, list) or not all(isinstance(s, int) and not isinstance(s, bool) for s in cs):
             raise DataError(f"{src}: [design] centre_seeds must be a list of integers")
+    return design
 
-    raw = doc.get("factor")
-    if not isinstance(raw, list) or not raw:
-        raise DataError(f"{src}: no [[factor]] tables; give at least one factor with code, key, unit, low, high")
-    factors = [_factor_from_table(f"{src}: [[factor]] #{i + 1}", ft) for i, ft in enumerate(raw)]
+
+def _factor_key(ft: dict, where: str) -> str:
+    """The scene key a factor overrides: declared in the scene schema, taking a number, not per-run."""
+    from tdem.scene.keys import numeric_key_problem
+
+    key = ft.get("key")
+    if not isinstance(key, str) or "." not in key:
+        raise DataError(f"{where}: key must be the scene key it overrides, e.g. 'bond.disk_radius'")
+    if key in RESERVED_KEYS:
+        raise DataError(f"{where}: key {key!r} is set per run by the study (packing seed); it cannot be a factor")
+    problem = numeric_key_problem(key)
+    if problem:
+        raise DataError(f"{where}: key {problem}")
+    return key
+
+
+def _coding(ft: dict, where: str, unit: str) -> Tuple[float, float]:
+    """(centre, actual change per coded unit) from low and high, or from centre and step_coded."""
+    low = _num(where, ft, "low")
+    high = _num(where, ft, "high")
+    centre = _num(where, ft, "centre", _num(where, ft, "center"))
+    step_coded = _num(where, ft, "step_coded")
+    if low is not None and high is not None:
+        if not high > low:
+            raise DataError(f"{where}: high ({high} {unit}) must be greater than low ({low} {unit})")
+        mid = 0.5 * (low + high)
+        if centre is not None and not math.isclose(centre, mid, rel_tol=1e-6, abs_tol=1e-9 * (high - low)):
+            raise DataError(f"{where}: centre {centre} {unit} is not the midpoint {mid:g} {unit} of low and "
+                            f"high; the linear coding needs a symmetric range")
+        return mid, 0.5 * (high - low)
+    if centre is not None and step_coded is not None:
+        if not step_coded > 0:
+            raise DataError(f"{where}: step_coded must be > 0 (actual change per coded unit)")
+        return centre, step_coded
+    raise DataError(f"{where}: give low and high (actual values at coded -1 and +1), "
+                    f"or centre and step_coded")
+
+
+def _factor(ft: dict, i: int, src: str) -> Factor:
+    where = f"{src}: [[factor]] #{i + 1}"
+    code = ft.get("code")
+    if not isinstance(code, str) or not _CODE_RE.match(code):
+        raise DataError(f"{where}: code must be letters/digits starting with a letter (e.g. 'A'), got {code!r}")
+    where += f" (code {code!r})"
+    key = _factor_key(ft, where)
+    unit = ft.get("unit", "-")
+    if not isinstance(unit, str):
+        raise DataError(f"{where}: unit must be a string such as 'mm' or '-'")
+    if _si_factor(unit) is None:
+        raise DataError(f"{where}: unit {unit!r} is not understood; use e.g. '-', 'mm', 'Pa', 'N/m^3'")
+    _check_keys(ft, FACTOR_KEYS, where, _FACTOR_ALIASES)
+    centre, half = _coding(ft, where, unit)
+    vary = ft.get("vary", True)
+    if not isinstance(vary, bool):
+        raise DataError(f"{where}: vary must be true or false")
+    return Factor(code=code, key=key, unit=unit, centre=centre, half_range=half, name=str(ft.get("name", "")),
+                  vary=vary, step=_num(where, ft, "step"), base=_num(where, ft, "base"))
+
+
+def _check_factors(factors: Sequence[Factor], design: dict, src: str) -> None:
     codes = [f.code for f in factors]
     for c in codes:
         if codes.count(c) > 1:
@@ -409,9 +468,17 @@ def study_from_doc(doc: dict, path: Path) -> Study:
             if f.vary and f.step is None:
                 raise DataError(f"{src}: factor {f.code!r} varies along the path but has no step; give step "
                                 f"(actual change per path step, in {f.unit}) or vary = false")
-    study = Study(name=str(st.get("name", path.stem)), scene_path=str(scene_path), factors=tuple(factors),
-                  design=design, responses=tuple(responses), seed=int(seed), target=target,
-                  fixed_overrides=tuple(fixed), source=src, response_units={str(k): str(v) for k, v in runits.items()})
-    study.runs()   # surfaces design errors (too many factors, bad alpha) at load time
-    return study
 
+
+def study_from_doc(doc: dict, path: Path) -> Study:
+    src = str(path)
+    study = _study_table(doc, path, src)
+    design = _design_table(doc, src)
+    raw = doc.get("factor")
+    if not isinstance(raw, list) or not raw:
+        raise DataError(f"{src}: no [[factor]] tables; give at least one factor with code, key, unit, low, high")
+    factors = tuple(_factor(ft, i, src) for i, ft in enumerate(raw))
+    _check_factors(factors, design, src)
+    result = Study(factors=factors, design=design, source=src, **study)
+    result.runs()   # surfaces design errors (too many factors, bad alpha) at load time
+    return result
