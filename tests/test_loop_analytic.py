@@ -445,3 +445,13 @@ def test_cli_and_api_share_the_loop_defaults_and_a_loop_file_sets_workers(tmp_pa
         assert main(args + ["--config", str(conf)]) == 2
         err = capsys.readouterr().err.strip()
         assert message in err and "\n" not in err and str(conf) in err
+
+
+def test_free_keys_and_levels_are_checked_against_the_scene_declaration():
+    from tdem.errors import DataError
+
+    assert lp.parse_free("bond.shear_stiffness_per_area=3e7:7e7").name == "bond.shear_stiffness_per_area"
+    with pytest.raises(DataError, match="'bond.normal_stifness_per_area' is not a scene key"):
+        lp.parse_free("bond.normal_stifness_per_area=3e7:7e7")
+    with pytest.raises(DataError, match="does not take a number"):
+        lp.parse_free("simulation.backend=1:2")

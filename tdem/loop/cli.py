@@ -222,6 +222,12 @@ def _levels(args, conf: dict) -> dict:
             raise DataError(f"--levels {t!r}: expected KEY=V1,V2 with numbers") from None
         if not sep:
             raise DataError(f"--levels {t!r}: expected KEY=V1,V2")
+    from tdem.scene.keys import numeric_key_problem
+
+    for k in levels:
+        problem = numeric_key_problem(k)
+        if problem:
+            raise DataError(f"loop levels {k!r}: {problem}")
     return levels
 
 

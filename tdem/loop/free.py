@@ -27,6 +27,11 @@ def parse_free(text: str) -> cat.FreeParam:
     if not sep or not key.strip() or len(vals) not in (2, 3) or not vals[0] < vals[-1]:
         raise DataError(f"--free {text!r}: expected KEY=LO:HI or KEY=LO:MID:HI with plain numbers, "
                         f"LO < HI, e.g. bond.normal_stiffness_per_area=3e7:7e7")
+    from tdem.scene.keys import numeric_key_problem
+
+    problem = numeric_key_problem(key.strip())
+    if problem:   # checked against the scene declaration, as the DOE's factor keys are
+        raise DataError(f"--free {text!r}: {problem}")
     return cat.FreeParam(key.strip(), "scene", vals[0], vals[-1], math.nan, tuple(vals), "base")
 
 
