@@ -103,7 +103,7 @@ def run_scene(scene, out_dir, progress: bool = True, snapshots=None, vtk=None, s
     error = None
     t0 = time.perf_counter()
     try:
-        total = sim._end_step
+        total = sim.end_step
         if progress and np.isfinite(total):
             from tqdm import tqdm
 
@@ -174,7 +174,7 @@ def run_ensemble(scenes, out_dirs, progress: bool = False) -> list:
         build_s = time.perf_counter() - t_build
         recs = [Recorder(m, o, snapshots=0, vtk=0) for m, o in zip(ens.members, outs)]
         t0 = time.perf_counter()
-        batch_info = {"size": len(scenes), "particles": int(ens.engine.s.N), "build_time_s": build_s}
+        batch_info = {"size": len(scenes), "particles": int(ens.n_particles), "build_time_s": build_s}
 
         def close(r, error=None):
             ens.retire(r, error)
@@ -193,7 +193,7 @@ def run_ensemble(scenes, out_dirs, progress: bool = False) -> list:
         if progress:
             from tqdm import tqdm
 
-            bar = tqdm(total=int(sum(m._end_step for m in ens.members)), unit="step", dynamic_ncols=True,
+            bar = tqdm(total=int(sum(m.end_step for m in ens.members)), unit="step", dynamic_ncols=True,
                        file=sys.stderr, desc=f"batch of {len(scenes)}")
         for r in range(len(scenes)):
             sample(r)
@@ -218,7 +218,7 @@ def run_ensemble(scenes, out_dirs, progress: bool = False) -> list:
                         sample(r)
                 if bar is not None:
                     bar.update(done * len(live))
-                    bar.set_postfix_str(f"{len(live)} running, {ens.engine.s.N} particles", refresh=False)
+                    bar.set_postfix_str(f"{len(live)} running, {ens.n_particles} particles", refresh=False)
         except KeyboardInterrupt:
             for r in range(len(scenes)):
                 if results[r] is None:
@@ -240,7 +240,7 @@ class Recorder:
         self.out = out
         scene = sim.scene
         cfg = scene.simulation
-        total_steps = sim._end_step
+        total_steps = sim.end_step
         if not np.isfinite(total_steps):
             raise SceneError(f"{scene.source_path or 'scene'}: nothing ends this run; set simulation.duration "
                              "or give a wall role = \"loading\" with stop_displacement")
@@ -252,7 +252,7 @@ class Recorder:
         self.ke_max = 0.0
         self.work_J = 0.0
         self.last_intact = sim.n_intact_bonds()
-        self.loading = sim._loading
+        self.loading = sim.loading_wall
         self.n_snap = int(snapshots or 0)
         self.n_vtk = int(vtk or 0)
         self.snap_steps = self._marks(self.n_snap)
@@ -264,7 +264,7 @@ class Recorder:
 
             self.snapshot_writer = SnapshotWriter(out / "snapshots", sim)
         self.initial_bonds = sim.n_bonds
-        from tdem.engine.setup import initial_contact_state
+        from tdem.prepare import initial_contact_state
 
         self.initial_contacts = initial_contact_state(scene, sim.assembly) if sim.assembly.info.get("stalk") else None
 

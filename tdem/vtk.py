@@ -30,6 +30,7 @@ from typing import Iterable, Mapping, Optional, Sequence, Tuple
 import numpy as np
 
 from tdem import io as tio
+from tdem.engine.bond_law import failure_ratio
 from tdem.viewer.geometry import wall_corners
 
 PVD_NAME = "series.pvd"
@@ -108,7 +109,7 @@ def write_vtu_snapshot(out_dir, index: int, time_s: float, state: Mapping, bonds
             shear_ratio = np.asarray(_get(bonds, "shear_ratio"), dtype=np.float64).reshape(-1)
             m = len(i)
             cell_data = {
-                "stress_ratio": [np.maximum(np.maximum(normal_ratio, np.abs(shear_ratio)), 0.0)],
+                "stress_ratio": [failure_ratio(normal_ratio, shear_ratio)],
                 "normal_ratio": [normal_ratio],
                 "shear_ratio": [shear_ratio],
                 "broken": [(~intact).astype(np.int32)],

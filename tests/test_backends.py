@@ -18,9 +18,8 @@ NO_VULKAN = dict(os.environ, VK_ICD_FILENAMES="/nonexistent/icd.json", VK_DRIVER
 
 
 def test_compile_failure_names_backend_precision_and_fix():
-    scene = particle_scene([[0, 0, 0]], [1e-3])
     err = RuntimeError("[spirv_codegen.cpp:visit@951] Instruction Cos(14) does not 64bits operation\n")
-    msg = compile_failure(scene, "vulkan", err)
+    msg = compile_failure("scene.toml", "f64", "vulkan", err)
     assert "\n" not in msg
     assert "vulkan backend" in msg and "in f64" in msg and "Cos(14)" in msg
     assert msg.endswith('use precision = "f32" or backend = "cpu"')

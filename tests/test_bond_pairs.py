@@ -119,17 +119,17 @@ def test_target_count_mode_on_the_mini_packing():
     from pathlib import Path
 
     from tdem.build import assemble
-    from tdem.engine.setup import prepare
+    from tdem.prepare import prepare
     from tdem.scene import load_scene
 
     scene = load_scene(Path(__file__).resolve().parents[1] / "scenes" / "orss_mini.toml")
     assert scene.bond.target_bonds_per_particle == pytest.approx(4.60)
     a = assemble(scene)
-    setup = prepare(scene, a)
-    pairs = setup.bond_pairs
+    model = prepare(scene, a)
+    pairs = model.bond_pairs
     assert len(pairs) / a.n_particles == pytest.approx(4.60, abs=0.05)
-    # the chosen factor is reported on the set-up's scene, and bonds exactly the pairs within it
-    factor = setup.scene.bond.contact_radius_factor
+    # the chosen factor is reported in the model's bond law, and bonds exactly the pairs within it
+    factor = model.bond.contact_radius_factor
     assert factor > 1.0
     d = np.linalg.norm(a.position[:, None, :] - a.position[None, :, :], axis=2)
     within = d <= factor * (a.radius[:, None] + a.radius[None, :])

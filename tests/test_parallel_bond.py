@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from conftest import material, particle_scene
+from tdem.engine import bond_law
 from tdem.engine.simulation import Simulation
 from tdem.scene.schema import BondConfig
 
@@ -37,6 +38,78 @@ def geometry(rb):
     area = math.pi * rb**2
     j = 0.5 * math.pi * rb**4
     return area, j, 0.5 * j
+
+
+def test_cross_section_is_the_disk_of_radius_rb():
+    for rb in (1e-4, 0.8e-3, 2.5e-3):
+        np.testing.assert_allclose(bond_law.cross_section(rb), geometry(rb), rtol=1e-15)
+
+
+def test_bond_time_step_is_the_stiffest_spring_of_the_pair():
+    cfg = bond(kn=1.0e9, kt=2.0e9, rb=0.8e-3)
+    sim = pair_sim(cfg)
+    m = 1000.0 * 4.0 / 3.0 * math.pi * R**3
+    area, j, i_bend = geometry(cfg.disk_radius_m)
+    # equal spheres: reduced mass m / 2 and reduced inertia (2/5 m R^2) / 2
+    translation = math.sqrt(0.5 * m / (max(1.0e9, 2.0e9) * area))
+    rotation = math.sqrt(0.5 * 0.4 * m * R**2 / max(2.0e9 * j, 1.0e9 * i_bend))
+    assert sim.bond_dt_s == pytest.approx(min(translation, rotation), rel=1e-12)
+
+
+def test_failure_order_is_tension_shear_separation():
+    assert bond_law.reference_mode(2.0, 2.0, 1.0, 1.0, True) == bond_law.MODE_TENSILE
+    assert bond_law.reference_mode(0.5, 2.0, 1.0, 1.0, True) == bond_law.MODE_SHEAR
+    assert bond_law.reference_mode(0.5, 0.5, 1.0, 1.0, True) == bond_law.MODE_SEPARATION
+    assert bond_law.reference_mode(0.5, 0.5, 1.0, 1.0, False) == bond_law.MODE_INTACT
+    assert [bond_law.BREAK_MODES[k] for k in range(4)] == ["intact", "tensile", "shear", "separation"]
+
+
+def test_numpy_reference_gives_the_analytic_stretch_and_twist():
+    rb, kn, kt, dt, u, omega = 0.8e-3, 1.0e9, 2.0e9, 1e-7, 1e-3, 2.0
+    area, j, _ = geometry(rb)
+    n = np.array([1.0, 0.0, 0.0])
+    state = (0.0, np.zeros(3), 0.0, np.zeros(3))
+    for _ in range(100):
+        state = bond_law.reference_update(n, u * n, omega * n, 0.0, *state, kn, kt, rb, dt)
+    assert state[0] == pytest.approx(kn * area * u * 100 * dt, rel=1e-12)
+    assert state[2] == pytest.approx(-kt * j * omega * 100 * dt, rel=1e-12)
+    sigma, tau = bond_law.reference_stresses(*state, rb)
+    assert sigma == pytest.approx(kn * u * 100 * dt, rel=1e-12)
+    assert tau == pytest.approx(kt * rb * omega * 100 * dt, rel=1e-12)
+
+
+def test_kernel_law_matches_the_numpy_reference_under_combined_motion():
+    """Stretch, shear, twist, bending and spin at once: the kernels and the numpy reference agree."""
+    cfg = bond(kn=1.0e9, kt=2.0e9, rb=0.8e-3)
+    dt, steps = 1e-7, 300
+    sim = pair_sim(cfg, dt=dt)
+    r = np.array([R, R])
+    v = np.array([[1e-4, -2e-4, 0.5e-4], [6e-4, 3e-4, -2e-4]])
+    w = np.array([[3.0, -1.0, 2.0], [-1.5, 4.0, 0.5]])
+    sim.set_state(velocity=v, angular_velocity=w)
+    x = sim.state()["position"]
+    state = (0.0, np.zeros(3), 0.0, np.zeros(3))
+    for _ in range(steps):
+        x = x + dt * v                       # kinematic spheres drift at their prescribed velocities
+        d = x[1] - x[0]
+        dist = np.linalg.norm(d)
+        n = d / dist
+        ci, cj = n * (dist * r[0] / r.sum()), -n * (dist * r[1] / r.sum())
+        v_rel = v[1] + np.cross(w[1], cj) - v[0] - np.cross(w[0], ci)
+        state = bond_law.reference_update(n, v_rel, w[1] - w[0], 0.5 * np.dot(w[0] + w[1], n), *state,
+                                          cfg.normal_stiffness_per_area_N_per_m3,
+                                          cfg.shear_stiffness_per_area_N_per_m3, cfg.disk_radius_m, dt)
+    sim.step(steps)
+    bf = sim.bond_forces()
+    f_n, f_t, m_n, m_t = state
+    assert bf["f_n"][0] == pytest.approx(f_n, rel=1e-10)
+    np.testing.assert_allclose(bf["f_t"][0], f_t, rtol=1e-10, atol=1e-10 * np.linalg.norm(f_t))
+    assert bf["m_n"][0] == pytest.approx(m_n, rel=1e-10)
+    np.testing.assert_allclose(bf["m_t"][0], m_t, rtol=1e-10, atol=1e-10 * np.linalg.norm(m_t))
+    sigma, tau = bond_law.reference_stresses(*state, cfg.disk_radius_m)
+    b = sim.bonds()
+    assert b.normal_ratio[0] == pytest.approx(sigma / cfg.critical_normal_stress_Pa, rel=1e-10)
+    assert b.shear_ratio[0] == pytest.approx(tau / cfg.critical_shear_stress_Pa, rel=1e-10)
 
 
 # The four load cases are checks with tolerances, shared with tests/test_vulkan.py, which runs

@@ -470,7 +470,7 @@ def test_into_cortex_needs_the_compressed_packing():
 def test_initial_pith_pressure_is_the_virial_of_the_hertz_forces():
     from types import SimpleNamespace
 
-    from tdem.engine.setup import initial_contact_state
+    from tdem.prepare import initial_contact_state
     from tdem.scene import load_scene
 
     scene = load_scene(Path(__file__).resolve().parents[1] / "scenes" / "orss_mini.toml")

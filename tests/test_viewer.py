@@ -24,12 +24,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tdem.engine.bond_law import failure_ratio
 from tdem.errors import DataError
 from tdem.viewer import colours
 from tdem.viewer.app import CurveHistory, WallGeometry, loading_force_N
 from tdem.viewer.browser import HeadlessBrowser, find_chromium
 from tdem.viewer.geometry import plane_axes, quat_z_to, rotation_matrix, wall_corners
-from tdem.viewer.replay import (SnapshotWriter, bond_stress_ratio, read_snapshots, snapshot_indices,
+from tdem.viewer.replay import (SnapshotWriter, read_snapshots, snapshot_indices,
                                 write_snapshot, write_snapshot_bonds)
 
 REPO = Path(__file__).resolve().parents[1]
@@ -67,8 +68,8 @@ def test_speed_and_region_colours():
     assert "mm/s" in colours.speed_legend_html(top)
 
 
-def test_bond_stress_ratio_is_the_larger_of_the_two_criteria():
-    r = bond_stress_ratio(np.array([0.2, 0.9, -0.5]), np.array([0.5, -0.3, 0.1]))
+def test_failure_ratio_is_the_larger_of_the_two_criteria():
+    r = failure_ratio(np.array([0.2, 0.9, -0.5]), np.array([0.5, -0.3, 0.1]))
     assert np.allclose(r, [0.5, 0.9, 0.1])
 
 

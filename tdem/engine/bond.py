@@ -1,19 +1,4 @@
-"""Parallel bond (EDEM Bonding; Potyondy & Cundall 2004) as pure Taichi functions.
-
-State per bond, all acting on particle j (i gets the opposite):
-``f_n`` tensile normal force (tension positive), ``f_t`` shear force vector,
-``m_n`` twisting moment about the bond axis, ``m_t`` bending moment vector.
-They start at zero at formation and grow from the relative velocities:
-
-    d f_n = +v_n S_n A dt      (v_n > 0 when the pair separates)
-    d f_t = -v_t S_t A dt
-    d m_n = -w_n S_t J dt
-    d m_t = -w_t S_n I dt      (I = J / 2)
-
-Before each increment the stored shear force and bending moment are turned
-with the bond axis (projected into the new tangent plane, keeping their
-length) and spun about it by the pair's mean spin, so a rigid rotation of the
-pair leaves them unchanged and builds nothing new.
+"""The parallel-bond law as pure Taichi functions (the law itself: :mod:`tdem.engine.bond_law`).
 
 The contact point splits the centre distance in proportion to the radii, so
 the branch vectors add up to the centre line: a rigidly rotating pair then has
@@ -21,13 +6,12 @@ zero relative contact-point velocity.
 """
 import taichi as ti
 
-from tdem.engine import runtime
+from tdem.engine import bond_law, runtime
+from tdem.engine.bond_law import MODE_INTACT, MODE_SEPARATION, MODE_SHEAR, MODE_TENSILE
 from tdem.engine.contact import rotate_into_plane
 
-MODE_INTACT = 0
-MODE_TENSILE = 1
-MODE_SHEAR = 2
-MODE_SEPARATION = 3
+# the numpy function compiled as it stands: one formula for kernels, time step checks and tests
+cross_section = ti.func(bond_law.cross_section)
 
 
 @ti.func
@@ -70,9 +54,7 @@ def spin_about(vec, n, angle: float):
 def bond_update(n_old, n, v_rel, w_rel, w_mean_n: float, f_n: float, f_t, m_n: float, m_t,
                 kn: float, kt: float, rb: float, dt: float):
     """Advance one bond by dt; return the new (f_n, f_t, m_n, m_t)."""
-    area = 3.141592653589793 * rb * rb
-    j_polar = 0.5 * area * rb * rb
-    i_bend = 0.5 * j_polar
+    area, j_polar, i_bend = cross_section(rb)
     angle = w_mean_n * dt
     f_t_rot = spin_about(rotate_into_plane(f_t, n), n, angle)
     m_t_rot = spin_about(rotate_into_plane(m_t, n), n, angle)
@@ -90,9 +72,34 @@ def bond_update(n_old, n, v_rel, w_rel, w_mean_n: float, f_n: float, f_t, m_n: f
 @ti.func
 def bond_stresses(f_n: float, f_t, m_n: float, m_t, rb: float):
     """Maximum tensile and shear stress on the bond's cross-section (Pa)."""
-    area = 3.141592653589793 * rb * rb
-    j_polar = 0.5 * area * rb * rb
-    i_bend = 0.5 * j_polar
+    area, j_polar, i_bend = cross_section(rb)
     sigma = f_n / area + m_t.norm() * rb / i_bend
     tau = f_t.norm() / area + ti.abs(m_n) * rb / j_polar
     return sigma, tau
+
+
+@ti.func
+def failure_mode(sigma: float, tau: float, sigma_c: float, tau_c: float, separated: ti.i32) -> ti.i32:
+    """Tension first, then shear, then separation (when it is a failure mode): MODE_* or MODE_INTACT."""
+    mode = MODE_INTACT
+    if sigma > sigma_c:
+        mode = MODE_TENSILE
+    elif tau > tau_c:
+        mode = MODE_SHEAR
+    elif separated == 1:
+        mode = MODE_SEPARATION
+    return mode
+
+
+@ti.func
+def damping_force(v_rel, n, kn: float, kt: float, rb: float, damping_ratio: float, m_i: float, m_j: float):
+    """Viscous force of the bond springs on j, 2 zeta sqrt(k A m*) per direction (zero when zeta = 0)."""
+    f_damp = ti.Vector([0.0, 0.0, 0.0])
+    if damping_ratio > 0.0:
+        area, _, _ = cross_section(rb)
+        m_red = m_i * m_j / (m_i + m_j)
+        c_n = 2.0 * damping_ratio * ti.sqrt(kn * area * m_red)
+        c_t = 2.0 * damping_ratio * ti.sqrt(kt * area * m_red)
+        vn = v_rel.dot(n)
+        f_damp = -c_n * vn * n - c_t * (v_rel - vn * n)
+    return f_damp

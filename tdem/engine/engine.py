@@ -1,7 +1,7 @@
 """`Engine`: one set of Taichi fields holding one or more replicas, and their stepping.
 
-A single run is an Engine of one replica; a batched ensemble puts B prepared
-replicas (:class:`tdem.engine.setup.ReplicaSetup`) side by side. Every
+A single run is an Engine of one replica; a batched ensemble puts B
+replicas (each a :class:`tdem.engine.model.Model`) side by side. Every
 replica keeps its own index range, pair segment, hash buckets, walls, time
 step and clock (see :mod:`tdem.engine.state`), so its numbers are the same as
 in a run of its own: the CPU runs are bitwise identical (tests/test_ensemble.py).
@@ -16,8 +16,9 @@ from typing import List, Sequence
 
 import numpy as np
 
+from tdem.engine.bond_law import bond_parameters
+from tdem.engine.model import Model
 from tdem.engine.runtime import ensure_runtime
-from tdem.engine.setup import ReplicaSetup, bond_parameters
 from tdem.errors import BackendError, SceneError, SimulationAborted
 
 # Measured crossover on 2 CPU threads (docs/benchmarks.md, section 1): the serial
@@ -27,7 +28,7 @@ from tdem.errors import BackendError, SceneError, SimulationAborted
 SERIAL_BELOW_PARTICLES = 12_000
 
 
-def use_serial_kernel(cfg, replica_particles: int) -> bool:
+def use_serial_kernel(model: Model, replica_particles: int) -> bool:
     """Whether a CPU run takes the serial many-steps kernel (the two compute the same bits).
 
     An explicit ``simulation.serial_below_particles`` decides alone. Otherwise a run
@@ -36,25 +37,23 @@ def use_serial_kernel(cfg, replica_particles: int) -> bool:
     SERIAL_BELOW_PARTICLES is. The size is a replica's, not the ensemble's: the
     serial kernel's cost per sphere does not depend on how many replicas there are.
     """
-    if cfg.serial_below_particles is not None:
-        return replica_particles < cfg.serial_below_particles
-    threads = cfg.threads or os.cpu_count() or 1
+    if model.serial_below_particles is not None:
+        return replica_particles < model.serial_below_particles
+    threads = model.threads or os.cpu_count() or 1
     return threads == 1 or replica_particles < SERIAL_BELOW_PARTICLES
 
 
-def compile_failure(scene, arch: str, exc: BaseException) -> str:
+def compile_failure(source: str, precision: str, arch: str, exc: BaseException) -> str:
     """One line for a kernel the backend could not compile: backend, precision, Taichi's reason, the fix."""
     from tdem.engine.runtime import backend_of_arch
 
-    cfg = scene.simulation
     backend = backend_of_arch(arch)
     reason = " ".join(str(exc).split())[:300] or type(exc).__name__
-    if cfg.precision == "f64" and backend != "cpu":
+    if precision == "f64" and backend != "cpu":
         fix = 'use precision = "f32" or backend = "cpu"'
     else:
         fix = 'use backend = "cpu"'
-    return (f"{scene.source_path or 'scene'}: the {backend} backend ({arch}) cannot compile the kernels in "
-            f"{cfg.precision} ({reason}); {fix}")
+    return f"{source}: the {backend} backend ({arch}) cannot compile the kernels in {precision} ({reason}); {fix}"
 
 
 # Fields of engines that are gone, kept for the next engine of the same sizes. Taichi compiles
@@ -100,48 +99,45 @@ def _acquire_state(owner, *args, **kwargs):
 
 
 class Engine:
-    def __init__(self, setups: Sequence[ReplicaSetup]):
-        from tdem.engine.state import State
+    def __init__(self, models: Sequence[Model]):
         from tdem.engine.stepper import initialise
 
-        self.setups: List[ReplicaSetup] = list(setups)
-        first = self.setups[0].scene
-        cfg = first.simulation
-        for st in self.setups[1:]:
-            c = st.scene.simulation
-            if (c.backend, c.precision) != (cfg.backend, cfg.precision):
-                raise SceneError(f"{st.scene.source_path or 'scene'}: replicas of one batch must share the backend "
-                                 f"and precision ({cfg.backend}/{cfg.precision}); run this one separately")
-            if st.n_walls != self.setups[0].n_walls or len(st.scene.materials) != len(first.materials):
-                raise SceneError(f"{st.scene.source_path or 'scene'}: replicas of one batch need the same number "
+        self.models: List[Model] = list(models)
+        first = self.models[0]
+        for st in self.models[1:]:
+            if (st.backend, st.precision) != (first.backend, first.precision):
+                raise SceneError(f"{st.source}: replicas of one batch must share the backend "
+                                 f"and precision ({first.backend}/{first.precision}); run this one separately")
+            if st.n_walls != first.n_walls or st.n_materials != first.n_materials:
+                raise SceneError(f"{st.source}: replicas of one batch need the same number "
                                  "of walls and materials; run this one separately")
-        self.arch = ensure_runtime(cfg.backend, cfg.precision, cfg.threads)
-        self.fdtype = np.float64 if cfg.precision == "f64" else np.float32
-        self.R = len(self.setups)
-        n = np.array([st.n_particles for st in self.setups])
-        q = np.array([st.pair_capacity for st in self.setups])
+        self.arch = ensure_runtime(first.backend, first.precision, first.threads)
+        self.fdtype = np.float64 if first.precision == "f64" else np.float32
+        self.R = len(self.models)
+        n = np.array([st.n_particles for st in self.models])
+        q = np.array([st.pair_capacity for st in self.models])
         self.p_lo = np.concatenate([[0], np.cumsum(n)[:-1]]).astype(np.int64)
         self.p_hi = self.p_lo + n
         self.q_lo = np.concatenate([[0], np.cumsum(q)[:-1]]).astype(np.int64)
         self.b_lo = np.zeros(self.R, np.int64)    # set when bonds are uploaded
         self.b_hi = np.zeros(self.R, np.int64)
-        self.n_walls = self.setups[0].n_walls
-        self.s = s = _acquire_state(self, self.R, int(n.sum()), self.n_walls, len(first.materials), int(q.sum()),
-                                    sum(st.bond_capacity for st in self.setups),
-                                    max(st.hash_size for st in self.setups), compensated_drift=cfg.precision == "f32")
+        self.n_walls = first.n_walls
+        self.s = s = _acquire_state(self, self.R, int(n.sum()), self.n_walls, first.n_materials, int(q.sum()),
+                                    sum(st.bond_capacity for st in self.models),
+                                    max(st.hash_size for st in self.models), compensated_drift=first.precision == "f32")
         self.version = 0
         self._cache = {}
         self._upload(n, q)
-        if all(st.bond_pairs is not None for st in self.setups):
-            self.upload_bonds([st.bond_pairs for st in self.setups])
-        self.serial = self.arch in ("x64", "arm64") and use_serial_kernel(cfg, int(n.max()))
+        if all(st.bond_pairs is not None for st in self.models):
+            self.upload_bonds([st.bond_pairs for st in self.models])
+        self.serial = self.arch in ("x64", "arm64") and use_serial_kernel(first, int(n.max()))
         self._launch(initialise, s)
 
     # ------------------------------------------------------------------ set-up
     def _upload(self, n, q):
         s, f = self.s, self.fdtype
         cat = np.concatenate
-        sets = self.setups
+        sets = self.models
         asm = [st.assembly for st in sets]
         s.rep.from_numpy(np.repeat(np.arange(self.R), n).astype(np.int32))
         s.p_lo.from_numpy(self.p_lo.astype(np.int32))
@@ -161,26 +157,24 @@ class Engine:
         s.reach.from_numpy(cat([st.reach for st in sets]).astype(np.int32))
         for name in ("e_star", "g_star", "beta", "mu_s", "mu_r"):
             getattr(s, name).from_numpy(np.stack([st.material_tables[name] for st in sets]).astype(f))
-        s.gravity.from_numpy(np.array([st.scene.simulation.gravity_m_per_s2 for st in sets], f).reshape(self.R, 3))
-        s.local_damping.from_numpy(np.array([st.scene.simulation.settle_local_damping
-                                             if st.scene.simulation.settle_time_s > 0.0
-                                             else st.scene.simulation.local_damping for st in sets], f))
+        s.gravity.from_numpy(np.array([st.gravity_m_per_s2 for st in sets], f).reshape(self.R, 3))
+        s.local_damping.from_numpy(np.array([st.settle_local_damping if st.settle_time_s > 0.0 else st.local_damping
+                                             for st in sets], f))
         s.skin.from_numpy(np.array([st.skin_m for st in sets], f))
         s.cell_size.from_numpy(np.array([st.cell_size_m for st in sets], f))
         s.origin.from_numpy(np.array([st.origin_m for st in sets], f).reshape(self.R, 3))
-        s.break_on_separation.from_numpy(np.array(
-            [int(bool(st.scene.bond and st.scene.bond.break_on_separation)) for st in sets], np.int32))
+        s.break_on_separation.from_numpy(np.array([int(st.break_on_separation) for st in sets], np.int32))
         W = s.W
         wp = np.zeros((self.R * W, 3))
         wn = np.zeros((self.R * W, 3))
         wv = np.zeros((self.R * W, 3))
         wmat = np.zeros(self.R * W, np.int32)
         for r, st in enumerate(sets):
-            settling = st.scene.simulation.settle_time_s > 0.0
-            for k, w in enumerate(st.scene.walls):
-                wp[r * W + k], wn[r * W + k] = w.point_m, w.normal
-                wv[r * W + k] = (0.0, 0.0, 0.0) if settling else w.velocity_m_per_s
-                wmat[r * W + k] = st.scene.material_index(w.material)
+            k = len(st.walls)
+            wp[r * W:r * W + k], wn[r * W:r * W + k] = st.walls.point_m, st.walls.normal
+            # settling walls stand still
+            wv[r * W:r * W + k] = 0.0 if st.settle_time_s > 0.0 else st.walls.velocity_m_per_s
+            wmat[r * W:r * W + k] = st.walls.material
         s.wp.from_numpy(wp.astype(f))
         s.wn.from_numpy(wn.astype(f))
         s.wv.from_numpy(wv.astype(f))
@@ -190,13 +184,12 @@ class Engine:
     def end_settling(self, replica: int):
         """The replica's walls take their velocities and its local damping its test value."""
         s, f = self.s, self.fdtype
-        st = self.setups[replica]
+        st = self.models[replica]
         wv = s.wv.to_numpy()
-        for k, w in enumerate(st.scene.walls):
-            wv[replica * s.W + k] = w.velocity_m_per_s
+        wv[replica * s.W:replica * s.W + st.n_walls] = st.walls.velocity_m_per_s
         s.wv.from_numpy(wv.astype(f))
         damping = s.local_damping.to_numpy()
-        damping[replica] = st.scene.simulation.local_damping
+        damping[replica] = st.local_damping
         s.local_damping.from_numpy(damping.astype(f))
 
     def upload_bonds(self, pairs_per_replica: Sequence[np.ndarray]):
@@ -209,8 +202,9 @@ class Engine:
         pos = self.read("x").astype(float)
         glob = [np.asarray(p, np.int64).reshape(-1, 2) + self.p_lo[r] for r, p in enumerate(pairs_per_replica)]
         pairs = np.concatenate(glob) if m else np.zeros((0, 2), np.int64)
-        params = [bond_parameters(st.scene, st.assembly, np.asarray(p, np.int64).reshape(-1, 2))
-                  for st, p in zip(self.setups, pairs_per_replica)]
+        params = [bond_parameters(st.bond, st.assembly.radius, st.assembly.region,
+                                  np.asarray(p, np.int64).reshape(-1, 2))
+                  for st, p in zip(self.models, pairs_per_replica)]
 
         def column(key):
             return np.concatenate([p[key] for p in params]) if m else np.zeros(0)
@@ -269,7 +263,8 @@ class Engine:
         try:
             return kernel(*args)
         except Exception as exc:   # Taichi's codegen raises RuntimeError or TaichiCompilationError
-            raise BackendError(compile_failure(self.setups[0].scene, self.arch, exc)) from exc
+            first = self.models[0]
+            raise BackendError(compile_failure(first.source, first.precision, self.arch, exc)) from exc
 
     def set_active(self, r: int, active: bool):
         self.s.active[r] = int(bool(active))

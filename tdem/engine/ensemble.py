@@ -12,34 +12,45 @@ from __future__ import annotations
 
 from typing import Dict, List, Optional, Sequence
 
+from tdem.engine.model import Model
 from tdem.engine.simulation import Simulation
 from tdem.errors import SceneError, SimulationAborted
-from tdem.scene.schema import Scene
 
 
 class Ensemble:
-    def __init__(self, scenes: Sequence[Scene], assemblies: Optional[Sequence] = None):
-        from tdem.engine.engine import Engine
-        from tdem.engine.setup import prepare
+    """Models (or Scenes, set up here with their ``assemblies``) advanced together in one Engine."""
 
-        scenes = list(scenes)
-        if not scenes:
+    def __init__(self, models: Sequence, assemblies: Optional[Sequence] = None):
+        from tdem.engine.engine import Engine
+
+        sources = list(models)
+        if not sources:
             raise SceneError("an ensemble needs at least one scene")
-        for sc in scenes:
-            if sc.bond is not None and sc.bond.formation_time_s > 0.0:
-                raise SceneError(f"{sc.source_path or 'scene'}: batched runs need bonds formed at the start "
+        assemblies = list(assemblies) if assemblies is not None else [None] * len(sources)
+        if not all(isinstance(m, Model) for m in sources):
+            from tdem.prepare import set_up
+
+            models = [m if isinstance(m, Model) else set_up(m, a) for m, a in zip(sources, assemblies)]
+        for m in models:
+            if m.bond is not None and m.bond_pairs is None:
+                raise SceneError(f"{m.source}: batched runs need bonds formed at the start "
                                  "(bond.formation_time = 0); run this scene on its own")
-        assemblies = list(assemblies) if assemblies is not None else [None] * len(scenes)
-        self.engine = Engine([prepare(sc, a) for sc, a in zip(scenes, assemblies)])
-        self.members: List[Simulation] = [Simulation(sc, engine=self.engine, replica=r)
-                                          for r, sc in enumerate(scenes)]
-        self._retired = [False] * len(scenes)
+        self.engine = Engine(models)
+        # a member built from a Scene keeps it, for its .scene
+        self.members: List[Simulation] = [Simulation(src, engine=self.engine, replica=r)
+                                          for r, src in enumerate(sources)]
+        self._retired = [False] * len(sources)
         self.errors: Dict[int, str] = {}
         for r, m in enumerate(self.members):
             self._check(r)
 
     def __len__(self) -> int:
         return len(self.members)
+
+    @property
+    def n_particles(self) -> int:
+        """Particles of all members together."""
+        return int(self.engine.s.N)
 
     @property
     def live(self) -> List[int]:
@@ -62,25 +73,18 @@ class Ensemble:
         live = self.live
         if not live:
             return 0
-        n = int(min([n] + [self.members[r]._end_step - self.members[r].steps for r in live]
-                    # stop exactly where a member's settling ends, as a Simulation does on its own
-                    + [self.members[r].settle_steps - self.members[r].steps for r in live
-                       if not self.members[r]._settled]))
+        # stop exactly where a member ends or its settling ends, as a Simulation does on its own
+        n = int(min([n] + [self.members[r].steps_left() for r in live]))
         if n <= 0:
             return 0
         self.engine.advance(n)
         for r in live:
-            m = self.members[r]
-            m.steps += n
-            m.time_s = m.steps * m.dt_s
-            if not m._settled and m.steps >= m.settle_steps:
-                self.engine.end_settling(r)
-                m._settled = True
+            self.members[r].advanced(n)
             self._check(r)
         return n
 
     def _check(self, r: int):
         try:
-            self.members[r]._check_overflow()
+            self.members[r].check_overflow()
         except SimulationAborted as exc:
             self.retire(r, str(exc))

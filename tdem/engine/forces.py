@@ -1,15 +1,17 @@
 """Force kernels: pair contacts, bonds, walls, and the per-particle gather.
 
-One call of :func:`compute_forces` runs, as separate parallel phases,
-(1) every owned contact pair, (2) every intact bond, and (3) per particle the
-gather of its pair and bond contributions, its wall contacts, gravity,
+One call of :func:`compute_forces` runs three phases, each one parallel loop:
+(1) :func:`pair_phase`, every owned contact pair; (2) :func:`bond_phase`,
+every intact bond; (3) :func:`gather_phase`, per particle the sum of its pair
+and bond contributions, its wall contacts (:func:`wall_contacts`), gravity,
 external load and local damping, followed by the second half-kick of
 velocity Verlet. No phase writes a float that another thread also writes.
+The phases are ``ti.func``s, inlined into the step kernels: splitting them
+costs nothing at run time.
 """
 import taichi as ti
 
-from tdem.engine.bond import (MODE_INTACT, MODE_SEPARATION, MODE_SHEAR, MODE_TENSILE, bond_stresses,
-                              bond_update)
+from tdem.engine.bond import MODE_INTACT, bond_stresses, bond_update, damping_force, failure_mode
 from tdem.engine.contact import hertz_mindlin, rolling_torque
 from tdem.engine.neighbours import pair_end
 
@@ -17,7 +19,14 @@ from tdem.engine.neighbours import pair_end
 @ti.func
 def compute_forces(s: ti.template(), step_share: float):
     """Forces of every active replica; its history advances by step_share x its dt (0 at set-up)."""
-    # (1) contact pairs, once per pair at its owner i
+    pair_phase(s, step_share)
+    bond_phase(s, step_share)
+    gather_phase(s, step_share)
+
+
+@ti.func
+def pair_phase(s: ti.template(), step_share: float):
+    """Hertz-Mindlin force and torques of each contact pair, once per pair at its owner i."""
     for i in range(s.N):
         r = s.rep[i]
         if s.active[r] == 0:
@@ -47,7 +56,10 @@ def compute_forces(s: ti.template(), step_share: float):
                 s.pair_ti[k] = ti.Vector([0.0, 0.0, 0.0])
                 s.pair_tj[k] = ti.Vector([0.0, 0.0, 0.0])
 
-    # (2) parallel bonds
+
+@ti.func
+def bond_phase(s: ti.template(), step_share: float):
+    """Each intact bond: increment, stresses and failure ratios, breakage, then its force and torques."""
     for b in range(s.n_bonds[None]):
         if s.b_state[b] == MODE_INTACT and s.active[s.rep[s.b_i[b]]] == 1:
             i = s.b_i[b]
@@ -74,13 +86,10 @@ def compute_forces(s: ti.template(), step_share: float):
             s.b_sig_ratio[b] = sigma / s.b_sigc[b]
             s.b_tau_ratio[b] = tau / s.b_tauc[b]
             s.b_sep_ratio[b] = (dist - s.b_len0[b]) / (s.b_sep[b] - s.b_len0[b])
-            mode = MODE_INTACT
-            if sigma > s.b_sigc[b]:
-                mode = MODE_TENSILE
-            elif tau > s.b_tauc[b]:
-                mode = MODE_SHEAR
-            elif s.break_on_separation[r] == 1 and dist > s.b_sep[b]:
-                mode = MODE_SEPARATION
+            separated = 0
+            if s.break_on_separation[r] == 1 and dist > s.b_sep[b]:
+                separated = 1
+            mode = failure_mode(sigma, tau, s.b_sigc[b], s.b_tauc[b], separated)
             if mode != MODE_INTACT:
                 s.b_state[b] = mode
                 s.b_time[b] = s.time[r]
@@ -88,21 +97,45 @@ def compute_forces(s: ti.template(), step_share: float):
                 s.b_ti[b] = ti.Vector([0.0, 0.0, 0.0])
                 s.b_tj[b] = ti.Vector([0.0, 0.0, 0.0])
             else:
-                # viscous damping of the bond springs (off unless b_damp > 0)
-                f_damp = ti.Vector([0.0, 0.0, 0.0])
-                if s.b_damp[b] > 0.0:
-                    area = 3.141592653589793 * rb * rb
-                    m_red = s.m[i] * s.m[j] / (s.m[i] + s.m[j])
-                    c_n = 2.0 * s.b_damp[b] * ti.sqrt(s.b_kn[b] * area * m_red)
-                    c_t = 2.0 * s.b_damp[b] * ti.sqrt(s.b_kt[b] * area * m_red)
-                    vn = v_rel.dot(n)
-                    f_damp = -c_n * vn * n - c_t * (v_rel - vn * n)
-                f_j = -fn * n + ft + f_damp
+                f_j = -fn * n + ft + damping_force(v_rel, n, s.b_kn[b], s.b_kt[b], rb, s.b_damp[b], s.m[i], s.m[j])
                 s.b_f[b] = -f_j
                 s.b_tj[b] = mn * n + mt + cj.cross(f_j)
                 s.b_ti[b] = -(mn * n + mt) + ci.cross(-f_j)
 
-    # (3) gather per particle, walls, body forces, second half-kick
+
+@ti.func
+def wall_contacts(s: ti.template(), i: ti.i32, r: ti.i32, dt_hist: float, f_in, t_in):
+    """Particle i against its replica's walls: (f, t) with the wall forces and torques added, wall by wall."""
+    f = f_in
+    t = t_in
+    for wi in range(s.n_walls):
+        g = r * s.W + wi
+        # n points from the particle into the wall
+        n = -s.wn[g]
+        gap = (s.x[i] - s.wp[g]).dot(s.wn[g])
+        delta = s.r[i] - gap
+        fw = ti.Vector([0.0, 0.0, 0.0])
+        if delta > 0.0:
+            mi = s.mat[i]
+            mw = s.wmat[g]
+            v_rel = s.wv[g] - s.v[i] - s.w[i].cross(s.r[i] * n)
+            fw, h, fn = hertz_mindlin(n, delta, v_rel, s.hw[i, wi], s.e_star[r, mi, mw], s.g_star[r, mi, mw],
+                                      s.r[i], s.m[i], s.beta[r, mi, mw], s.mu_s[r, mi, mw], dt_hist)
+            s.hw[i, wi] = h
+            t += (s.r[i] * n).cross(fw) + rolling_torque(s.mu_r[r, mi, mw], fn, s.r[i], s.w[i])
+            if s.w_touched[g] == 0:
+                s.w_touch_point[g] = s.wp[g]
+                s.w_touched[g] = 1
+        else:
+            s.hw[i, wi] = ti.Vector([0.0, 0.0, 0.0])
+        s.fw[i, wi] = fw
+        f += fw
+    return f, t
+
+
+@ti.func
+def gather_phase(s: ti.template(), step_share: float):
+    """Per particle: owned and partner pairs, bonds, walls, body forces, local damping, second half-kick."""
     for i in range(s.N):
         r = s.rep[i]
         if s.active[r] == 0:
@@ -128,28 +161,7 @@ def compute_forces(s: ti.template(), step_share: float):
             else:
                 f -= s.b_f[b]
                 t += s.b_tj[b]
-        for wi in range(s.n_walls):
-            g = r * s.W + wi
-            # n points from the particle into the wall
-            n = -s.wn[g]
-            gap = (s.x[i] - s.wp[g]).dot(s.wn[g])
-            delta = s.r[i] - gap
-            fw = ti.Vector([0.0, 0.0, 0.0])
-            if delta > 0.0:
-                mi = s.mat[i]
-                mw = s.wmat[g]
-                v_rel = s.wv[g] - s.v[i] - s.w[i].cross(s.r[i] * n)
-                fw, h, fn = hertz_mindlin(n, delta, v_rel, s.hw[i, wi], s.e_star[r, mi, mw], s.g_star[r, mi, mw],
-                                          s.r[i], s.m[i], s.beta[r, mi, mw], s.mu_s[r, mi, mw], dt_hist)
-                s.hw[i, wi] = h
-                t += (s.r[i] * n).cross(fw) + rolling_torque(s.mu_r[r, mi, mw], fn, s.r[i], s.w[i])
-                if s.w_touched[g] == 0:
-                    s.w_touch_point[g] = s.wp[g]
-                    s.w_touched[g] = 1
-            else:
-                s.hw[i, wi] = ti.Vector([0.0, 0.0, 0.0])
-            s.fw[i, wi] = fw
-            f += fw
+        f, t = wall_contacts(s, i, r, dt_hist, f, t)
         alpha = s.local_damping[r]
         if alpha > 0.0:
             # PFC local damping: removes a share of the force that does work, no effect at rest

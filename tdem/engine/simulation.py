@@ -1,21 +1,24 @@
 """`Simulation`: the small Python API over the Taichi engine.
 
-Build it from a validated Scene, advance it with ``step(n)``, read its state
-with ``state()``, ``wall_forces_N()``, ``bonds()``. Nothing here parses files
-or writes outputs. Batched runs use :class:`tdem.engine.ensemble.Ensemble`,
-whose members are Simulations too.
+Build it from a :class:`~tdem.engine.model.Model` (or, for convenience, a
+validated Scene, which :func:`tdem.prepare.set_up` turns into one), advance
+it with ``step(n)``, read its state with ``state()``, ``wall_forces_N()``,
+``bonds()``. Nothing here parses files, reads the scene or writes outputs.
+Batched runs use :class:`tdem.engine.ensemble.Ensemble`, whose members are
+Simulations too.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
+from typing import Optional
 
 import numpy as np
 
+from tdem.engine import bond_law
+from tdem.engine.model import Model
 from tdem.errors import SimulationAborted
-from tdem.scene.schema import Scene
-
-BREAK_MODES = {0: "intact", 1: "tensile", 2: "shear", 3: "separation"}
 
 
 @dataclass
@@ -26,7 +29,7 @@ class BondTable:
     normal_ratio: np.ndarray    # sigma / sigma_c (last computed while intact)
     shear_ratio: np.ndarray     # tau / tau_c
     break_time_s: np.ndarray    # nan while intact
-    break_mode: np.ndarray      # 0 intact, 1 tensile, 2 shear, 3 separation
+    break_mode: np.ndarray      # tdem.engine.bond_law.BREAK_MODES
     disk_radius_m: np.ndarray
     # stretch since formation over the stretch at which the pair separates (0 at formation, 1 breaks)
     separation_ratio: np.ndarray = None
@@ -40,81 +43,106 @@ class BondTable:
     @property
     def failure_ratio(self) -> np.ndarray:
         """How close each bond is to failing by any active criterion (1 breaks)."""
-        ratio = np.maximum(self.stress_ratio, 0.0)
-        if self.separation_failure and self.separation_ratio is not None:
-            ratio = np.maximum(ratio, self.separation_ratio)
-        return ratio
+        sep = self.separation_ratio if self.separation_failure else None
+        return bond_law.failure_ratio(self.normal_ratio, self.shear_ratio, sep)
 
     def __len__(self) -> int:
         return int(self.i.shape[0])
 
 
 class Simulation:
-    """A DEM simulation of one scene: one replica of an :class:`~tdem.engine.engine.Engine`.
+    """A DEM simulation of one model: one replica of an :class:`~tdem.engine.engine.Engine`.
 
-    ``Simulation(scene)`` owns an engine of its own. A member of a batched
+    ``Simulation(model)`` owns an engine of its own; ``Simulation(scene,
+    assembly=None)`` sets the scene up first (building its packing when no
+    assembly is given) and keeps it as :attr:`scene`. A member of a batched
     :class:`~tdem.engine.ensemble.Ensemble` is a Simulation over the shared
     engine: it reads like any other, but only the ensemble steps it.
     """
 
-    def __init__(self, scene: Scene, assembly=None, *, engine=None, replica: int = 0):
+    def __init__(self, model, assembly=None, *, engine=None, replica: int = 0):
         from tdem.engine.engine import Engine
-        from tdem.engine.setup import prepare
 
-        self.scene = scene
+        # the scene, when given one, only to hand back through .scene; nothing here reads it
+        self._scene = None
+        if not isinstance(model, Model):
+            from tdem.prepare import set_up
+
+            self._scene = model
+            model = engine.models[replica] if engine is not None else set_up(model, assembly)
         if engine is None:
-            engine = Engine([prepare(scene, assembly)])
+            engine = Engine([model])
         self.engine = engine
         self.replica = r = replica
-        st = engine.setups[r]
-        # the set-up's scene: the same, with the bonding range resolved when a count was asked for
-        self.scene = st.scene
-        self.assembly = st.assembly
+        self.model: Model = model
+        self.assembly = model.assembly
         self.arch = engine.arch
         self._fdtype = engine.fdtype
-        self.n_particles = st.n_particles
-        self.mass_kg = st.mass_kg
-        self.inertia_kg_m2 = st.inertia_kg_m2
-        self.wall_names = [w.name for w in scene.walls]
-        self.n_walls = len(scene.walls)
-        self.dt_s = st.dt_s
-        self.rayleigh_dt_s = st.rayleigh_dt_s
-        self.bond_dt_s = st.bond_dt_s
-        self.skin_m = st.skin_m
+        self.n_particles = model.n_particles
+        self.mass_kg = model.mass_kg
+        self.inertia_kg_m2 = model.inertia_kg_m2
+        self.wall_names = list(model.walls.names)
+        self.n_walls = model.n_walls
+        self.dt_s = model.dt_s
+        self.rayleigh_dt_s = model.rayleigh_dt_s
+        self.bond_dt_s = model.bond_dt_s
+        self.skin_m = model.skin_m
         self._lo, self._hi = int(engine.p_lo[r]), int(engine.p_hi[r])
         self._w0 = r * engine.s.W
-        self._bonds_formed = st.bond_pairs is not None
+        self._bonds_formed = model.bond_pairs is not None
         self.steps = 0
         self.time_s = 0.0
         self.serial = engine.serial
-        self._loading = next((k for k, w in enumerate(scene.walls) if w.role == "loading"), None)
-        self.settle_steps = int(math.ceil(scene.simulation.settle_time_s / self.dt_s - 1e-9))
+        self.settle_steps = int(math.ceil(model.settle_time_s / self.dt_s - 1e-9))
         self._settled = self.settle_steps == 0
         self._end_step = self._last_step()
         if engine.R == 1:   # an ensemble retires a member that overflows and runs the others
-            self._check_overflow()
+            self.check_overflow()
 
     @classmethod
-    def from_scene(cls, scene: Scene) -> "Simulation":
-        return cls(scene)
+    def from_scene(cls, scene, assembly=None) -> "Simulation":
+        return cls(scene, assembly)
+
+    @property
+    def scene(self):
+        """The scene this simulation was set up from, with the bonding range it resolved (None for a Model)."""
+        if self._scene is None:
+            return None
+        from tdem.prepare import resolved_scene
+
+        return resolved_scene(self._scene, self.model)
 
     @property
     def s(self):
         """The engine's Taichi fields (all replicas; this one is ``replica``)."""
         return self.engine.s
 
+    @property
+    def end_step(self) -> float:
+        """Step count at which the run is over (duration or the loading wall's stop); inf when nothing ends it."""
+        return self._end_step
+
+    @property
+    def loading_wall(self) -> Optional[int]:
+        """Index of the loading wall (role = "loading"), whose travel and force make the curve; None without one."""
+        return self.model.walls.loading
+
+    @property
+    def settled(self) -> bool:
+        """Whether the settling (walls still, settling damping) is over; True when there is none."""
+        return self._settled
+
     def bond_parameters(self, pairs: np.ndarray) -> dict:
-        """Per-bond parameters (arrays over the bonds); see :func:`tdem.engine.setup.bond_parameters`."""
-        from tdem.engine.setup import bond_parameters
+        """Per-bond parameters (arrays over the bonds); see :func:`tdem.engine.bond_law.bond_parameters`."""
+        return bond_law.bond_parameters(self.model.bond, self.assembly.radius, self.assembly.region, pairs)
 
-        return bond_parameters(self.scene, self.assembly, pairs)
-
-    def _check_overflow(self):
+    def check_overflow(self):
+        """Raise SimulationAborted when this replica's contact candidates overflowed its pair table."""
         need = self.engine.overflow(self.replica)
         if need:
             raise SimulationAborted(
-                f"{self.scene.source_path or 'scene'}: {need} contact candidates exceed the table of "
-                f"{self.engine.setups[self.replica].pair_capacity} ({self.scene.simulation.max_neighbours} per "
+                f"{self.model.source}: {need} contact candidates exceed the table of "
+                f"{self.model.pair_capacity} ({self.model.max_neighbours} per "
                 f"particle) near step {self.steps}; raise simulation.max_neighbours, or check for particles "
                 "collapsing into each other (time step)"
             )
@@ -125,57 +153,69 @@ class Simulation:
 
     # ------------------------------------------------------------- stepping
     def _last_step(self) -> float:
-        """Step count at which the run is over (duration or the loading wall's stop)."""
-        cfg = self.scene.simulation
+        m = self.model
         last = float("inf")
-        if cfg.duration_s is not None:
-            last = math.ceil(cfg.duration_s / self.dt_s - 0.5)
-        if self._loading is not None:
-            w = self.scene.walls[self._loading]
-            speed = float(np.linalg.norm(w.velocity_m_per_s))
-            if w.stop_displacement_m is not None and speed > 0.0:
-                last = min(last, self.settle_steps + math.ceil(w.stop_displacement_m / (speed * self.dt_s) - 1e-9))
+        if m.duration_s is not None:
+            last = math.ceil(m.duration_s / self.dt_s - 0.5)
+        if m.walls.loading is not None:
+            speed = float(np.linalg.norm(m.walls.velocity_m_per_s[m.walls.loading]))
+            stop = m.walls.stop_displacement_m
+            if stop is not None and speed > 0.0:
+                last = min(last, self.settle_steps + math.ceil(stop / (speed * self.dt_s) - 1e-9))
         return last
 
     @property
     def finished(self) -> bool:
         return self.steps >= self._end_step
 
+    def advanced(self, n: int):
+        """Account for n steps the engine has just done: the clock, and the end of settling when reached."""
+        self.steps += n
+        self.time_s = self.steps * self.dt_s
+        if not self._settled and self.steps >= self.settle_steps:
+            self.engine.end_settling(self.replica)
+            self._settled = True
+
+    def steps_left(self) -> int:
+        """Steps the engine may do at most before this replica needs the host: its end, or the end of settling."""
+        left = self._end_step - self.steps
+        if not self._settled:
+            left = min(left, self.settle_steps - self.steps)
+        return left
+
     def step(self, n: int = 1) -> int:
         """Advance up to n steps; stop early when the run is finished. Returns steps done."""
         if self.engine.R > 1:
             raise RuntimeError("a member of an ensemble is stepped by its Ensemble")
         dt = self.dt_s
-        bond = self.scene.bond
+        law = self.model.bond
         n = int(min(n, self._end_step - self.steps))
         if n <= 0:
             return 0
         done = 0
         while done < n:
             chunk = n - done
-            pending_bonds = bond is not None and not self._bonds_formed
+            pending_bonds = law is not None and not self._bonds_formed
             if pending_bonds:
                 # stop exactly at the formation step
-                chunk = max(1, min(chunk, math.ceil(bond.formation_time_s / dt - 1e-9) - self.steps))
+                chunk = max(1, min(chunk, math.ceil(law.formation_time_s / dt - 1e-9) - self.steps))
             if not self._settled:
                 chunk = max(1, min(chunk, self.settle_steps - self.steps))
             self.engine.advance(chunk)
             done += chunk
-            self.steps += chunk
-            self.time_s = self.steps * dt
-            self._check_overflow()
-            if not self._settled and self.steps >= self.settle_steps:
-                self.engine.end_settling(self.replica)
-                self._settled = True
-            if pending_bonds and self.time_s >= bond.formation_time_s - 1e-12:
-                from tdem.engine.setup import find_bond_pairs, resolve_bonding_range
-
-                x = self.positions_m()
-                self.scene = resolve_bonding_range(self.scene, self.assembly, x)
-                self.engine.setups[self.replica].scene = self.scene
-                self.engine.upload_bonds([find_bond_pairs(self.scene, self.assembly, x)])
-                self._bonds_formed = True
+            self.advanced(chunk)
+            self.check_overflow()
+            if pending_bonds and self.time_s >= law.formation_time_s - 1e-12:
+                self._form_bonds()
         return done
+
+    def _form_bonds(self):
+        """Bond the packing as it is now (bond.formation_time_s > 0)."""
+        law, pairs = bond_law.formed_bonds(self.model.bond, self.assembly, self.positions_m(), self.model.source)
+        self.model = dataclasses.replace(self.model, bond=law, bond_pairs=pairs)
+        self.engine.models[self.replica] = self.model
+        self.engine.upload_bonds([pairs])
+        self._bonds_formed = True
 
     # ------------------------------------------------------------- read-out
     def _read(self, name: str) -> np.ndarray:
@@ -214,24 +254,25 @@ class Simulation:
 
     def loading_displacement_m(self) -> float:
         """Travel of the loading wall since it first touched a particle (0 before)."""
-        if self._loading is None:
+        k = self.loading_wall
+        if k is None:
             return 0.0
-        g = self._w0 + self._loading
+        g = self._w0 + k
         if not self.engine.read("w_touched")[g]:
             return 0.0
-        v = np.asarray(self.scene.walls[self._loading].velocity_m_per_s, float)
+        v = self.model.walls.velocity_m_per_s[k]
         speed = np.linalg.norm(v)
         if speed == 0.0:
             return 0.0
-        delta = self.wall_points_m()[self._loading] - self.engine.read("w_touch_point")[g]
+        delta = self.wall_points_m()[k] - self.engine.read("w_touch_point")[g]
         return float(np.dot(delta, v / speed))
 
     def loading_force_N(self) -> float:
         """Reaction on the loading wall along its inward normal (compression positive)."""
-        if self._loading is None:
+        k = self.loading_wall
+        if k is None:
             return 0.0
-        n = np.asarray(self.scene.walls[self._loading].normal, float)
-        return float(-np.dot(self.wall_forces_N()[self._loading], n))
+        return float(-np.dot(self.wall_forces_N()[k], self.model.walls.normal[k]))
 
     def kinetic_energy_J(self) -> float:
         v = self._read("v").astype(float)
@@ -249,20 +290,20 @@ class Simulation:
         return BondTable(
             i=self._read_bonds("b_i").astype(np.int64) - self._lo,
             j=self._read_bonds("b_j").astype(np.int64) - self._lo,
-            intact=state == 0,
+            intact=state == bond_law.MODE_INTACT,
             normal_ratio=self._read_bonds("b_sig_ratio").astype(float),
             shear_ratio=self._read_bonds("b_tau_ratio").astype(float),
             break_time_s=self._read_bonds("b_time").astype(float),
             break_mode=state.astype(np.int8),
             disk_radius_m=self._read_bonds("b_rb").astype(float),
             separation_ratio=self._read_bonds("b_sep_ratio").astype(float),
-            separation_failure=bool(self.scene.bond is not None and self.scene.bond.break_on_separation),
+            separation_failure=self.model.break_on_separation,
         )
 
     def n_intact_bonds(self) -> int:
         if self.n_bonds == 0:
             return 0
-        return int(np.count_nonzero(self._read_bonds("b_state") == 0))
+        return int(np.count_nonzero(self._read_bonds("b_state") == bond_law.MODE_INTACT))
 
     def bond_forces(self) -> dict:
         """Raw per-bond state acting on particle j: f_n (tension +), f_t, m_n, m_t."""

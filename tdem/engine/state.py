@@ -18,21 +18,28 @@ so forces are gathered per particle with no float atomics.
 """
 import taichi as ti
 
-vec3 = ti.types.vector(3, float)
-
 
 @ti.data_oriented
 class State:
     def __init__(self, n_replicas: int, n_particles: int, n_walls: int, n_materials: int, pair_capacity: int,
                  bond_capacity: int, hash_size: int, compensated_drift: bool = False):
+        """Every field, allocated once at these sizes (the groups below, in this order)."""
         R = n_replicas
         # f32: per-step displacements of a quasi-static test are a few ulps of an absolute
         # position, so the drift of particles and walls is Kahan-compensated (docs/benchmarks.md)
         self.compensated_drift = bool(compensated_drift)
         N, W, K, P, B, H = n_particles, max(n_walls, 1), n_materials, pair_capacity, max(bond_capacity, 1), hash_size
         self.R, self.N, self.W, self.n_walls, self.K, self.P, self.B, self.H = R, N, W, n_walls, K, P, B, H
+        self._replica_fields()
+        self._particle_fields()
+        self._wall_and_material_fields()
+        self._neighbour_fields()
+        self._bond_fields()
+        self._option_fields()
 
-        # replicas: index ranges and everything that may differ between runs
+    def _replica_fields(self):
+        """Index ranges and everything that may differ between runs."""
+        R, N = self.R, self.N
         self.rep = ti.field(ti.i32, N)                 # replica of each particle
         self.p_lo = ti.field(ti.i32, R)
         self.p_hi = ti.field(ti.i32, R)
@@ -42,7 +49,9 @@ class State:
         self.dt = ti.field(float, R)
         self.time = ti.field(float, R)
 
-        # particles
+    def _particle_fields(self):
+        """Per particle: kinematics, loads, size, mass, material."""
+        N = self.N
         self.x = ti.Vector.field(3, float, N)
         self.v = ti.Vector.field(3, float, N)
         self.w = ti.Vector.field(3, float, N)
@@ -58,6 +67,9 @@ class State:
         self.x_c = ti.Vector.field(3, float, N)    # rounding carried by the compensated drift
         self.x_prev = ti.Vector.field(3, float, N)  # position before the drift (forms the carry)
 
+    def _wall_and_material_fields(self):
+        """Material-pair tables per replica; walls (infinite planes with prescribed velocity)."""
+        R, N, W, K = self.R, self.N, self.W, self.K
         # material-pair tables, per replica
         self.e_star = ti.field(float, (R, K, K))
         self.g_star = ti.field(float, (R, K, K))
@@ -77,7 +89,9 @@ class State:
         self.fw = ti.Vector.field(3, float, (N, W))    # force on particle i from its replica's wall w
         self.hw = ti.Vector.field(3, float, (N, W))    # tangential history against each wall
 
-        # cell hash
+    def _neighbour_fields(self):
+        """Cell hash and the pair tables: owned pairs (CSR) with their state, and the reverse table."""
+        R, N, P, H = self.R, self.N, self.P, self.H
         self.cell_of = ti.Vector.field(3, ti.i32, N)
         self.reach = ti.field(ti.i32, N)               # cells searched in each direction
         self.cell_count = ti.field(ti.i32, R * H)
@@ -104,7 +118,9 @@ class State:
         self.dn_fill = ti.field(ti.i32, N)
         self.dn_pair = ti.field(ti.i32, P)
 
-        # bonds
+    def _bond_fields(self):
+        """Bonds: ends, per-bond parameters, state, failure record, and the per-particle index."""
+        N, B = self.N, self.B
         self.n_bonds = ti.field(ti.i32, ())
         self.b_i = ti.field(ti.i32, B)
         self.b_j = ti.field(ti.i32, B)
@@ -132,7 +148,9 @@ class State:
         self.bond_off = ti.field(ti.i32, N + 1)
         self.bond_ref = ti.field(ti.i32, 2 * B)        # 2 * bond + side (0: particle is i)
 
-        # per replica: neighbour search, counters, body forces, options
+    def _option_fields(self):
+        """Per replica: neighbour search, counters, body forces, options."""
+        R = self.R
         self.flag_rebuild = ti.field(ti.i32, R)
         self.any_rebuild = ti.field(ti.i32, ())        # some replica rebuilds this step
         self.overflow = ti.field(ti.i32, R)            # pairs needed when the segment overflowed
@@ -144,7 +162,6 @@ class State:
         self.skin = ti.field(float, R)
         self.local_damping = ti.field(float, R)
         self.break_on_separation = ti.field(ti.i32, R)
-
 
 def _fields(s):
     return [v for v in vars(s).values() if isinstance(v, ti.Field)]

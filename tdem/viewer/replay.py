@@ -25,31 +25,21 @@ from typing import Optional, Sequence
 import numpy as np
 
 from tdem import io as tio
+from tdem.engine.bond_law import failure_ratio
 from tdem.errors import DataError
 
 SNAPSHOT_DIR = "snapshots"
 _SNAP_RE = re.compile(r"^snap_(\d{5,})\.npz$")
 
 
-def bond_stress_ratio(normal_ratio, shear_ratio, separation_ratio=None) -> np.ndarray:
-    """max(sigma/sigma_c, |tau|/tau_c[, separation ratio]), never below 0.
-
-    Compression does not break a bond. With separation failure on (the ORSS
-    scenes) the bonds part long before any stress criterion matters, so the
-    stretch towards separation is part of the ratio: 1 means the bond breaks.
-    """
-    normal = np.asarray(normal_ratio, dtype=float)
-    shear = np.abs(np.asarray(shear_ratio, dtype=float))
-    ratio = np.maximum(np.maximum(normal, shear), 0.0)
-    if separation_ratio is not None:
-        ratio = np.maximum(ratio, np.asarray(separation_ratio, dtype=float))
-    return ratio
-
-
 def ratio_of(bonds) -> np.ndarray:
-    """The failure ratio of a live BondTable (separation counted when it is a failure mode)."""
+    """The failure ratio of a live BondTable (separation counted when it is a failure mode).
+
+    The engine's own definition (:func:`tdem.engine.bond_law.failure_ratio`), so the colour a
+    bond is shown in and the point where the engine breaks it cannot drift apart.
+    """
     sep = bonds.separation_ratio if getattr(bonds, "separation_failure", False) else None
-    return bond_stress_ratio(bonds.normal_ratio, bonds.shear_ratio, sep)
+    return failure_ratio(bonds.normal_ratio, bonds.shear_ratio, sep)
 
 
 def snapshot_path(snap_dir, index: int) -> Path:
