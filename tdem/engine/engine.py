@@ -104,18 +104,18 @@ class Engine:
 
         self.models: List[Model] = list(models)
         first = self.models[0]
-        for st in self.models[1:]:
-            if (st.backend, st.precision) != (first.backend, first.precision):
-                raise SceneError(f"{st.source}: replicas of one batch must share the backend "
+        for model in self.models[1:]:
+            if (model.backend, model.precision) != (first.backend, first.precision):
+                raise SceneError(f"{model.source}: replicas of one batch must share the backend "
                                  f"and precision ({first.backend}/{first.precision}); run this one separately")
-            if st.n_walls != first.n_walls or st.n_materials != first.n_materials:
-                raise SceneError(f"{st.source}: replicas of one batch need the same number "
+            if model.n_walls != first.n_walls or model.n_materials != first.n_materials:
+                raise SceneError(f"{model.source}: replicas of one batch need the same number "
                                  "of walls and materials; run this one separately")
         self.arch = ensure_runtime(first.backend, first.precision, first.threads)
         self.fdtype = np.float64 if first.precision == "f64" else np.float32
         self.R = len(self.models)
-        n = np.array([st.n_particles for st in self.models])
-        q = np.array([st.pair_capacity for st in self.models])
+        n = np.array([model.n_particles for model in self.models])
+        q = np.array([model.pair_capacity for model in self.models])
         self.p_lo = np.concatenate([[0], np.cumsum(n)[:-1]]).astype(np.int64)
         self.p_hi = self.p_lo + n
         self.q_lo = np.concatenate([[0], np.cumsum(q)[:-1]]).astype(np.int64)
@@ -123,13 +123,14 @@ class Engine:
         self.b_hi = np.zeros(self.R, np.int64)
         self.n_walls = first.n_walls
         self.s = s = _acquire_state(self, self.R, int(n.sum()), self.n_walls, first.n_materials, int(q.sum()),
-                                    sum(st.bond_capacity for st in self.models),
-                                    max(st.hash_size for st in self.models), compensated_drift=first.precision == "f32")
+                                    sum(model.bond_capacity for model in self.models),
+                                    max(model.hash_size for model in self.models),
+                                    compensated_drift=first.precision == "f32")
         self.version = 0
         self._cache = {}
         self._upload(n, q)
-        if all(st.bond_pairs is not None for st in self.models):
-            self.upload_bonds([st.bond_pairs for st in self.models])
+        if all(model.bond_pairs is not None for model in self.models):
+            self.upload_bonds([model.bond_pairs for model in self.models])
         self.serial = self.arch in ("x64", "arm64") and use_serial_kernel(first, int(n.max()))
         self._launch(initialise, s)
 
@@ -137,8 +138,8 @@ class Engine:
     def _upload(self, n, q):
         s, f = self.s, self.fdtype
         cat = np.concatenate
-        sets = self.models
-        asm = [st.assembly for st in sets]
+        models = self.models
+        asm = [model.assembly for model in models]
         s.rep.from_numpy(np.repeat(np.arange(self.R), n).astype(np.int32))
         s.p_lo.from_numpy(self.p_lo.astype(np.int32))
         s.p_hi.from_numpy(self.p_hi.astype(np.int32))
@@ -146,35 +147,35 @@ class Engine:
         s.q_cap.from_numpy(q.astype(np.int32))
         s.q_rep.from_numpy(np.repeat(np.arange(self.R), q).astype(np.int32))
         s.active.from_numpy(np.ones(self.R, np.int32))
-        s.dt.from_numpy(np.array([st.dt_s for st in sets], f))
+        s.dt.from_numpy(np.array([model.dt_s for model in models], f))
         s.x.from_numpy(cat([a.position for a in asm]).astype(f))
         s.v.from_numpy(cat([a.velocity for a in asm]).astype(f))
         s.w.from_numpy(cat([a.angular_velocity for a in asm]).astype(f))
         s.r.from_numpy(cat([a.radius for a in asm]).astype(f))
-        s.m.from_numpy(cat([st.mass_kg for st in sets]).astype(f))
-        s.inertia.from_numpy(cat([st.inertia_kg_m2 for st in sets]).astype(f))
+        s.m.from_numpy(cat([model.mass_kg for model in models]).astype(f))
+        s.inertia.from_numpy(cat([model.inertia_kg_m2 for model in models]).astype(f))
         s.mat.from_numpy(cat([a.material for a in asm]).astype(np.int32))
-        s.reach.from_numpy(cat([st.reach for st in sets]).astype(np.int32))
+        s.reach.from_numpy(cat([model.reach for model in models]).astype(np.int32))
         for name in ("e_star", "g_star", "beta", "mu_s", "mu_r"):
-            getattr(s, name).from_numpy(np.stack([st.material_tables[name] for st in sets]).astype(f))
-        s.gravity.from_numpy(np.array([st.gravity_m_per_s2 for st in sets], f).reshape(self.R, 3))
-        s.local_damping.from_numpy(np.array([st.settle_local_damping if st.settle_time_s > 0.0 else st.local_damping
-                                             for st in sets], f))
-        s.skin.from_numpy(np.array([st.skin_m for st in sets], f))
-        s.cell_size.from_numpy(np.array([st.cell_size_m for st in sets], f))
-        s.origin.from_numpy(np.array([st.origin_m for st in sets], f).reshape(self.R, 3))
-        s.break_on_separation.from_numpy(np.array([int(st.break_on_separation) for st in sets], np.int32))
+            getattr(s, name).from_numpy(np.stack([model.material_tables[name] for model in models]).astype(f))
+        s.gravity.from_numpy(np.array([model.gravity_m_per_s2 for model in models], f).reshape(self.R, 3))
+        s.local_damping.from_numpy(np.array([model.settle_local_damping if model.settle_time_s > 0.0
+                                             else model.local_damping for model in models], f))
+        s.skin.from_numpy(np.array([model.skin_m for model in models], f))
+        s.cell_size.from_numpy(np.array([model.cell_size_m for model in models], f))
+        s.origin.from_numpy(np.array([model.origin_m for model in models], f).reshape(self.R, 3))
+        s.break_on_separation.from_numpy(np.array([int(model.break_on_separation) for model in models], np.int32))
         W = s.W
         wp = np.zeros((self.R * W, 3))
         wn = np.zeros((self.R * W, 3))
         wv = np.zeros((self.R * W, 3))
         wmat = np.zeros(self.R * W, np.int32)
-        for r, st in enumerate(sets):
-            k = len(st.walls)
-            wp[r * W:r * W + k], wn[r * W:r * W + k] = st.walls.point_m, st.walls.normal
+        for r, model in enumerate(models):
+            k = len(model.walls)
+            wp[r * W:r * W + k], wn[r * W:r * W + k] = model.walls.point_m, model.walls.normal
             # settling walls stand still
-            wv[r * W:r * W + k] = 0.0 if st.settle_time_s > 0.0 else st.walls.velocity_m_per_s
-            wmat[r * W:r * W + k] = st.walls.material
+            wv[r * W:r * W + k] = 0.0 if model.settle_time_s > 0.0 else model.walls.velocity_m_per_s
+            wmat[r * W:r * W + k] = model.walls.material
         s.wp.from_numpy(wp.astype(f))
         s.wn.from_numpy(wn.astype(f))
         s.wv.from_numpy(wv.astype(f))
@@ -184,12 +185,12 @@ class Engine:
     def end_settling(self, replica: int):
         """The replica's walls take their velocities and its local damping its test value."""
         s, f = self.s, self.fdtype
-        st = self.models[replica]
+        model = self.models[replica]
         wv = s.wv.to_numpy()
-        wv[replica * s.W:replica * s.W + st.n_walls] = st.walls.velocity_m_per_s
+        wv[replica * s.W:replica * s.W + model.n_walls] = model.walls.velocity_m_per_s
         s.wv.from_numpy(wv.astype(f))
         damping = s.local_damping.to_numpy()
-        damping[replica] = st.local_damping
+        damping[replica] = model.local_damping
         s.local_damping.from_numpy(damping.astype(f))
 
     def upload_bonds(self, pairs_per_replica: Sequence[np.ndarray]):
@@ -202,9 +203,9 @@ class Engine:
         pos = self.read("x").astype(float)
         glob = [np.asarray(p, np.int64).reshape(-1, 2) + self.p_lo[r] for r, p in enumerate(pairs_per_replica)]
         pairs = np.concatenate(glob) if m else np.zeros((0, 2), np.int64)
-        params = [bond_parameters(st.bond, st.assembly.radius, st.assembly.region,
+        params = [bond_parameters(model.bond, model.assembly.radius, model.assembly.region,
                                   np.asarray(p, np.int64).reshape(-1, 2))
-                  for st, p in zip(self.models, pairs_per_replica)]
+                  for model, p in zip(self.models, pairs_per_replica)]
 
         def column(key):
             return np.concatenate([p[key] for p in params]) if m else np.zeros(0)
