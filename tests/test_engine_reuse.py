@@ -60,3 +60,19 @@ def test_fields_in_use_are_not_shared():
     s1 = Simulation(a)
     s2 = Simulation(a)
     assert s1.s is not s2.s
+
+
+def test_a_model_runs_as_its_scene_does():
+    """The engine needs only the Model: built from it, a run gives the bits of the run built from the scene."""
+    from tdem.prepare import set_up
+
+    scene = _scene(2.0, 0.5, True)
+    model = set_up(scene)
+    with_scene = Simulation(scene)
+    with_scene.step(500)
+    x_scene = with_scene.positions_m()
+    del with_scene
+    alone = Simulation(model)
+    alone.step(500)
+    assert alone.scene is None and alone.loading_wall is None and alone.settled
+    assert np.array_equal(alone.positions_m(), x_scene)
