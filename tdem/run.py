@@ -115,7 +115,7 @@ def _advance(sim, recorder: "Recorder", t0: float, progress: bool):
     """Step ``sim`` to its end, sampling as ``recorder`` asks; the error that stopped it, or None."""
     bar = None
     try:
-        total = sim._end_step
+        total = sim.end_step
         if progress and np.isfinite(total):
             from tqdm import tqdm
 
@@ -178,7 +178,7 @@ class _EnsembleRun:
         self.build_s = build_s
         self.recs = [Recorder(m, o, snapshots=0, vtk=0) for m, o in zip(ens.members, outs)]
         self.t0 = time.perf_counter()
-        self.info = {"size": len(outs), "particles": int(ens.engine.s.N), "build_time_s": build_s}
+        self.info = {"size": len(outs), "particles": int(ens.n_particles), "build_time_s": build_s}
         self.results: list = [None] * len(outs)
 
     def close(self, r: int, error=None) -> None:
@@ -203,7 +203,7 @@ class _EnsembleRun:
         if progress:
             from tqdm import tqdm
 
-            bar = tqdm(total=int(sum(m._end_step for m in ens.members)), unit="step", dynamic_ncols=True,
+            bar = tqdm(total=int(sum(m.end_step for m in ens.members)), unit="step", dynamic_ncols=True,
                        file=sys.stderr, desc=f"batch of {n}")
         try:
             for r in range(n):
@@ -241,7 +241,7 @@ class _EnsembleRun:
                 self.sample(r)
         if bar is not None:
             bar.update(done * len(live))
-            bar.set_postfix_str(f"{len(live)} running, {ens.engine.s.N} particles", refresh=False)
+            bar.set_postfix_str(f"{len(live)} running, {ens.n_particles} particles", refresh=False)
         return True
 
 
@@ -253,7 +253,7 @@ class Recorder:
         self.out = out
         scene = sim.scene
         cfg = scene.simulation
-        total_steps = sim._end_step
+        total_steps = sim.end_step
         if not np.isfinite(total_steps):
             raise SceneError(f"{scene.source_path or 'scene'}: nothing ends this run; set simulation.duration "
                              "or give a wall role = \"loading\" with stop_displacement")
@@ -265,7 +265,7 @@ class Recorder:
         self.ke_max = 0.0
         self.work_J = 0.0
         self.last_intact = sim.n_intact_bonds()
-        self.loading = sim._loading
+        self.loading = sim.loading_wall
         self.n_snap = int(snapshots or 0)
         self.n_vtk = int(vtk or 0)
         self.snap_steps = self._marks(self.n_snap)
@@ -277,7 +277,7 @@ class Recorder:
 
             self.snapshot_writer = SnapshotWriter(out / "snapshots", sim)
         self.initial_bonds = sim.n_bonds
-        from tdem.engine.setup import initial_contact_state
+        from tdem.prepare import initial_contact_state
 
         self.initial_contacts = initial_contact_state(scene, sim.assembly) if sim.assembly.info.get("stalk") else None
 
@@ -381,8 +381,10 @@ class Recorder:
             summary["solid_fraction"] = stalk.get("pith_solid_fraction")
         if sim.n_bonds or scene.bond is not None:
             b = sim.bonds()
-            modes = {name: int(np.count_nonzero(b.break_mode == code)) for code, name in
-                     ((1, "tensile"), (2, "shear"), (3, "separation"))}
+            from tdem.engine.bond_law import BREAK_MODES, MODE_INTACT
+
+            modes = {name: int(np.count_nonzero(b.break_mode == code)) for code, name in BREAK_MODES.items()
+                     if code != MODE_INTACT}
             from tdem.build.bonds import bond_statistics
 
             counts = bond_statistics(np.stack([b.i, b.j], axis=1), sim.n_particles, sim.assembly.region)
