@@ -1,13 +1,13 @@
 """The set-up layer: a validated Scene and its packing -> the engine's :class:`~tdem.engine.model.Model`.
 
 :func:`set_up` is what callers use: it builds the packing
-(:func:`tdem.build.assemble`, which caches it) when none is given, then
+(:func:`tdem.specimen.assemble`, which caches it) when none is given, then
 :func:`prepare` reads the scene, once, into the arrays and scalars the
 engine runs on: masses, the time step, the bond law and the bonds formed at
 the start, the material-pair tables, the walls and the neighbour-search
 geometry. The engine never sees the Scene, and never builds a packing.
 
-It lives beside ``tdem.scene`` and ``tdem.build`` rather than in
+It lives beside ``tdem.scene`` and ``tdem.specimen`` rather than in
 ``tdem/engine/`` because it is the one module that imports both: the engine
 package then imports neither.
 """
@@ -21,6 +21,7 @@ import numpy as np
 from tdem.engine import bond_law, timestep
 from tdem.engine.model import Model, Walls
 from tdem.errors import SceneError
+from tdem.regions import REGION_PITH
 from tdem.scene.schema import Scene
 
 
@@ -35,14 +36,14 @@ def source_of(scene: Scene) -> str:
 def set_up(scene: Scene, assembly=None) -> Model:
     """The Model of a scene, built from ``assembly`` or, when None, from the packing the scene describes."""
     if assembly is None:
-        from tdem.build import assemble
+        from tdem.specimen import assemble
 
         assembly = assemble(scene)
     return prepare(scene, assembly)
 
 
 def prepare(scene: Scene, assembly) -> Model:
-    """The Model of a scene and its packing (arrays of :class:`tdem.build.Assembly`)."""
+    """The Model of a scene and its packing (arrays of :class:`tdem.specimen.Assembly`)."""
     a = assembly
     cfg = scene.simulation
     n = a.n_particles
@@ -171,7 +172,7 @@ def initial_contact_state(scene: Scene, assembly) -> dict:
     """
     r = assembly.radius
     x = assembly.position
-    from tdem.build.bonds import pairs_within
+    from tdem.specimen.bonds import pairs_within
 
     pairs = pairs_within(x, r, 1.0, 0.0, sort=False)
     out = {"n_overlapping_pairs": 0, "mean_initial_overlap_m": 0.0, "max_initial_overlap_m": 0.0,
@@ -193,7 +194,7 @@ def initial_contact_state(scene: Scene, assembly) -> dict:
         e_star = material_tables(scene)["e_star"][assembly.material[i], assembly.material[j]]
         r_star = r[i] * r[j] / (r[i] + r[j])
         force = (4.0 / 3.0) * e_star * np.sqrt(r_star) * delta**1.5
-        pith = (assembly.region[i] == 2) | (assembly.region[j] == 2)
+        pith = (assembly.region[i] == REGION_PITH) | (assembly.region[j] == REGION_PITH)
         (a, b), r3 = stalk["pith_semi_axes_m"], stalk["cortex_radius_m"]
         volume = math.pi * (a + r3) * (b + r3) * stalk["length_m"] if "length_m" in stalk else None
         if volume:

@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from tdem import io as tio
+from tdem.output import curve as files
 from tdem.errors import SceneError, SimulationAborted
 
 # a particle faster than this has blown up (m/s): nothing in a compression test
@@ -273,7 +274,7 @@ class Recorder:
         self.snapshot_writer = None
         self.vtk_entries = []
         if self.n_snap:
-            from tdem.viewer.replay import SnapshotWriter
+            from tdem.output.snapshots import SnapshotWriter
 
             self.snapshot_writer = SnapshotWriter(out / "snapshots", sim)
         self.initial_bonds = sim.n_bonds
@@ -326,7 +327,7 @@ class Recorder:
             self.snapshot_writer.write(sim, displacement_mm=sim.loading_displacement_m() * 1e3,
                                        force_N=sim.loading_force_N())
         if sim.steps in self.vtk_steps:
-            from tdem.vtk import walls_from_sim, write_vtu_snapshot
+            from tdem.output.vtk import walls_from_sim, write_vtu_snapshot
 
             self.vtk_entries.append(write_vtu_snapshot(self.out / "vtk", len(self.vtk_entries), t, sim.state(),
                                                        sim.bonds() if sim.n_bonds else None, walls_from_sim(sim)))
@@ -345,15 +346,8 @@ class Recorder:
         scene = sim.scene
         out = self.out
         complete = error is None
-        tio.write_csv(out / "walls.csv", ["time_s", "wall", "fx_N", "fy_N", "fz_N"], self.wall_rows)
-        st = sim.state()
-        arrays = dict(st)
-        if sim.n_bonds:
-            b = sim.bonds()
-            arrays.update(bond_i=b.i, bond_j=b.j, bond_intact=b.intact, bond_break_mode=b.break_mode,
-                          bond_break_time_s=b.break_time_s, bond_normal_ratio=b.normal_ratio,
-                          bond_shear_ratio=b.shear_ratio)
-        tio.write_npz(out / "final_state.npz", **arrays)
+        files.write_wall_forces(out / "walls.csv", self.wall_rows)
+        files.write_final_state(out / "final_state.npz", sim.state(), sim.bonds() if sim.n_bonds else None)
         summary = {
             "complete": complete,
             "error": error,
@@ -385,7 +379,7 @@ class Recorder:
 
             modes = {name: int(np.count_nonzero(b.break_mode == code)) for code, name in BREAK_MODES.items()
                      if code != MODE_INTACT}
-            from tdem.build.bonds import bond_statistics
+            from tdem.specimen.bonds import bond_statistics
 
             counts = bond_statistics(np.stack([b.i, b.j], axis=1), sim.n_particles, sim.assembly.region)
             summary.update(n_bonds=len(b), n_bonds_broken=int(np.count_nonzero(~b.intact)),
@@ -398,16 +392,14 @@ class Recorder:
         if self.initial_contacts is not None:
             summary["initial_contacts"] = self.initial_contacts
         if self.loading is not None:
-            tio.write_csv(out / "curve.csv",
-                          ["time_s", "displacement_mm", "force_N", "intact_bonds", "kinetic_energy_J"],
-                          self.curve_rows)
+            files.write_curve(out / "curve.csv", self.curve_rows)
             summary.update(self._curve_summary())
             if self.curve_rows:
-                _plot_curve(self.curve_rows, summary, out / "curve.png")
+                files.plot_curve(self.curve_rows, summary, out / "curve.png")
         if self.snapshot_writer is not None:
             self.snapshot_writer.close()
         if self.vtk_entries:
-            from tdem.vtk import write_pvd
+            from tdem.output.vtk import write_pvd
 
             write_pvd(out / "vtk", self.vtk_entries)
         summary.update(extra or {})
@@ -463,32 +455,6 @@ def _scene_hash(scene):
         return scene_hash(scene)
     except Exception:  # a scene built in code has no document to hash
         return None
-
-
-def _plot_curve(rows, summary, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    arr = np.array([r[1:4] for r in rows], float)
-    fig, ax = plt.subplots(figsize=(6.4, 4.0))
-    ax.plot(arr[:, 0], arr[:, 1], color="tab:blue", lw=1.5, label="platen force")
-    ax.set_xlabel("platen displacement since first contact (mm)")
-    ax.set_ylabel("force (N)", color="tab:blue")
-    if summary.get("rupture_force_N") is not None:
-        ax.plot([summary["rupture_displacement_mm"]], [summary["rupture_force_N"]], "o", color="tab:red",
-                label=f"rupture {summary['rupture_force_N']:.2f} N at {summary['rupture_displacement_mm']:.2f} mm")
-    ax2 = ax.twinx()
-    ax2.plot(arr[:, 0], arr[:, 2], color="tab:gray", lw=1.0, ls="--", label="intact bonds")
-    ax2.set_ylabel("intact bonds (count)", color="tab:gray")
-    lines = ax.get_legend_handles_labels()
-    lines2 = ax2.get_legend_handles_labels()
-    ax.legend(lines[0] + lines2[0], lines[1] + lines2[1], loc="upper left", fontsize=8)
-    ax.set_title("diametral compression")
-    ax.grid(alpha=0.3)
-    tio.write_png(fig, path)
-    plt.close(fig)
 
 
 def _print_summary(summary: dict, out) -> None:

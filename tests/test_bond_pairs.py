@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 from scipy.spatial.distance import cdist
 
-from tdem.build.bonds import bond_statistics, find_bond_pairs
+from tdem.specimen.bonds import bond_statistics, find_bond_pairs
 
 
 def brute_force_pairs(x, r, factor):
@@ -89,7 +89,7 @@ def test_paper_counts_are_bonds_over_particles():
 
 
 def test_contact_radius_factor_for_a_target_count():
-    from tdem.build.bonds import contact_radius_factor_for
+    from tdem.specimen.bonds import contact_radius_factor_for
 
     rng = np.random.default_rng(3)
     x = rng.random((600, 3)) * 6e-3
@@ -118,7 +118,7 @@ def test_empty_and_single_inputs():
 def test_target_count_mode_on_the_mini_packing():
     from pathlib import Path
 
-    from tdem.build import assemble
+    from tdem.specimen import assemble
     from tdem.prepare import prepare
     from tdem.scene import load_scene
 

@@ -22,6 +22,7 @@ import numpy as np
 import pytest
 
 from tdem import io as tio
+from tdem.output.curve import write_curve
 from tdem.loop import effects as fx
 from tdem.loop import loop as lp
 from tdem.loop import report as rp
@@ -64,14 +65,13 @@ def analytic_curve(overrides):
     return u, f
 
 
-CURVE_COLUMNS = ["time_s", "displacement_mm", "force_N", "intact_bonds", "kinetic_energy_J"]
 
 
 def analytic_runner(spec, out_dir, force_scale=1.0):
     """The stand-in simulator as a run: the curve.csv and summary.json a real run writes."""
     d, f = analytic_curve(spec.overrides)
     f = force_scale * f
-    tio.write_csv(out_dir / "curve.csv", CURVE_COLUMNS, ((0.0, x, y, 0, 0.0) for x, y in zip(d, f)))
+    write_curve(out_dir / "curve.csv", ((0.0, x, y, 0, 0.0) for x, y in zip(d, f)))
     summary = RunSummary(complete=True, scene_path=spec.scene_path, peak_force_N=float(f.max()))
     tio.write_json(out_dir / "summary.json", summary.to_dict())
     return summary

@@ -71,7 +71,7 @@ def test_mini_specimen_is_at_rest_when_the_platen_arrives(mini_run):
 
 
 def test_mini_segment_stays_put_along_its_axis(mini_run):
-    from tdem.build import assemble
+    from tdem.specimen import assemble
     from tdem.scene import load_scene
 
     out, s = mini_run

@@ -13,6 +13,7 @@ import pytest
 from tdem import io as tio
 from tdem.doe.study import DesignRun
 from tdem.loop.simcache import SimCache, scene_key
+from tdem.output.curve import write_curve
 from tdem.runs import key as runkey
 from tdem.runs.executor import Executor, RunResult
 from tdem.runs.key import runner_key
@@ -34,8 +35,7 @@ def analytic_runner(spec, out_dir):
     x = _value(spec)
     if x == 3.0:
         raise ValueError("the stand-in refuses x = 3")
-    tio.write_csv(out_dir / "curve.csv", ["time_s", "displacement_mm", "force_N", "intact_bonds",
-                                          "kinetic_energy_J"], [(0.0, 0.0, 0.0, 0, 0.0), (1.0, 1.0, 2 * x + 1, 0, 0.0)])
+    write_curve(out_dir / "curve.csv", [(0.0, 0.0, 0.0, 0, 0.0), (1.0, 1.0, 2 * x + 1, 0, 0.0)])
     summary = {"complete": True, "error": None, "rupture_force_N": 2 * x + 1, "n_bonds_broken": int(x)}
     tio.write_json(out_dir / "summary.json", summary)
     return summary

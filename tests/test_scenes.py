@@ -36,8 +36,8 @@ def test_orss_scenes_share_the_papers_physics():
 def test_paper_packing_ships_with_the_scene():
     # building it takes about 25 minutes on one core, so it ships in scenes/packings/;
     # a builder change that moves the key must ship the new packing too
-    from tdem.build.cache import SHIPPED_DIR
-    from tdem.build.stalk import packing_key
+    from tdem.specimen.cache import SHIPPED_DIR
+    from tdem.specimen.stalk import packing_key
     from tdem.scene import load_scene
 
     scene = load_scene(ROOT / "scenes" / "orss_paper.toml")
@@ -53,7 +53,7 @@ def test_paper_packing_ships_with_the_scene():
 
 @pytest.mark.slow
 def test_paper_stalk_has_the_papers_counts_and_steps_on_cpu():
-    from tdem.build.bonds import bond_statistics
+    from tdem.specimen.bonds import bond_statistics
     from tdem.engine.simulation import Simulation
     from tdem.scene import load_scene
 
@@ -68,7 +68,7 @@ def test_paper_stalk_has_the_papers_counts_and_steps_on_cpu():
     # radii shrink by the release scale, and the spheres are the paper's 0.4 / 0.6 mm again
     assert info["grown_filling_rate"] == pytest.approx(0.433, abs=1e-3)
     assert rate == pytest.approx(0.433 * info["release_scale"] ** 3, abs=2e-3)
-    from tdem.build.stalk import MODE_LARGE, MODE_SMALL, build_stalk
+    from tdem.specimen.stalk import MODE_LARGE, MODE_SMALL, build_stalk
 
     packing = build_stalk(scene.bodies[0], scene.simulation.seed)   # the shipped one: its size modes
     np.testing.assert_array_equal(packing.radius, r)

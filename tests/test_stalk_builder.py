@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from scipy.spatial.distance import cdist
 
-from tdem.build.stalk import build_stalk, touching_cortex_radius
+from tdem.specimen.stalk import build_stalk, touching_cortex_radius
 from tdem.errors import SceneError
 from tdem.scene.schema import PithMode, StalkBody
 
@@ -324,7 +324,7 @@ def test_pith_too_small_raises_scene_error():
 
 
 def test_cache_key_is_canonical_and_versioned(monkeypatch):
-    from tdem.build import cache
+    from tdem.specimen import cache
 
     k1 = cache.cache_key({"a": 1.0, "b": [1, 2], "c": "x"})
     k2 = cache.cache_key({"c": "x", "b": (1, 2), "a": 1.0})

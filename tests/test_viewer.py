@@ -29,8 +29,8 @@ from tdem.errors import DataError
 from tdem.viewer import colours
 from tdem.viewer.app import CurveHistory, WallGeometry, loading_force_N
 from tdem.viewer.browser import HeadlessBrowser, find_chromium
-from tdem.viewer.geometry import plane_axes, quat_z_to, rotation_matrix, wall_corners
-from tdem.viewer.replay import (SnapshotWriter, read_snapshots, snapshot_indices,
+from tdem.output.geometry import plane_axes, quat_z_to, rotation_matrix, wall_corners
+from tdem.output.snapshots import (SnapshotWriter, read_snapshots, snapshot_indices,
                                 write_snapshot, write_snapshot_bonds)
 
 REPO = Path(__file__).resolve().parents[1]
@@ -320,7 +320,7 @@ def test_live_view_in_a_real_browser(live_viewer, tmp_path):
     from PIL import Image
 
     import tdem
-    from tdem.build import assemble
+    from tdem.specimen import assemble
 
     viewer = live_viewer
     regions = sorted(set(np.unique(assemble(tdem.load_scene(_mini_scene_path())).region).tolist()))

@@ -7,7 +7,7 @@ import meshio
 import numpy as np
 import pytest
 
-from tdem.vtk import PVD_NAME, VtkSeriesWriter, read_pvd, walls_from_sim, write_pvd, write_vtu_snapshot
+from tdem.output.vtk import PVD_NAME, VtkSeriesWriter, read_pvd, walls_from_sim, write_pvd, write_vtu_snapshot
 
 REPO = Path(__file__).resolve().parents[1]
 MINI_SCENE = REPO / "scenes" / "orss_mini.toml"

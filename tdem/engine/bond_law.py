@@ -33,6 +33,7 @@ from typing import Optional
 import numpy as np
 
 from tdem.errors import SceneError
+from tdem.regions import REGION_CORTEX
 
 # float literal rather than np.pi: Taichi folds a module-level Python float into the kernels
 PI = 3.141592653589793
@@ -94,7 +95,7 @@ def bond_parameters(law: BondLaw, radius: np.ndarray, region: np.ndarray, pairs:
     seed so a run is reproducible.
     """
     m = len(pairs)
-    cortex = (region[pairs[:, 0]] == 1) & (region[pairs[:, 1]] == 1) if m else np.zeros(0, bool)
+    cortex = (region[pairs[:, 0]] == REGION_CORTEX) & (region[pairs[:, 1]] == REGION_CORTEX) if m else np.zeros(0, bool)
     stiffness = np.where(cortex, law.cortex_stiffness_factor, 1.0)
     strength = np.where(cortex, law.cortex_strength_factor, 1.0)
     if law.strength_scatter > 0.0 and m:
@@ -125,7 +126,7 @@ def formed_bonds(law: BondLaw, assembly, position: np.ndarray, source: str):
     """
     import dataclasses
 
-    from tdem.build.bonds import contact_radius_factor_for, find_bond_pairs
+    from tdem.specimen.bonds import contact_radius_factor_for, find_bond_pairs
 
     if assembly.bonds is not None:
         return law, np.asarray(assembly.bonds, np.int64).reshape(-1, 2)

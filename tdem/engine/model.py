@@ -33,7 +33,7 @@ class Walls:
 @dataclass(frozen=True, eq=False)
 class Model:
     source: str                           # the scene's path, or a name, for messages
-    assembly: object                      # tdem.build.Assembly: positions, radii, velocities, material, region
+    assembly: object                      # tdem.specimen.Assembly: positions, radii, velocities, material, region
     mass_kg: np.ndarray
     inertia_kg_m2: np.ndarray
     dt_s: float

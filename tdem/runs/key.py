@@ -22,9 +22,9 @@ from typing import Optional, Sequence
 _CODE_HASH: Optional[str] = None
 
 # the sources that turn a scene into a curve and its summary.json: the scene loader and
-# units, the builder, the engine, the runner and the curve rules (rupture, stiffness)
-# (specimen/ is build/'s new name in the issue 16 restructuring; a glob that matches nothing adds nothing)
-_CODE_GLOBS = ("engine/*.py", "build/*.py", "specimen/*.py", "scene/*.py", "measure/*.py", "run.py", "units.py")
+# units, the specimen builder, the scene-to-model set-up, the engine, the runner and the curve rules
+_CODE_GLOBS = ("engine/*.py", "specimen/*.py", "scene/*.py", "measure/*.py", "output/*.py", "prepare.py", "run.py",
+               "units.py")
 
 
 def code_hash() -> str:

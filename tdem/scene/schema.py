@@ -238,7 +238,7 @@ class StalkBody:
     def problem(self) -> Problem:
         """The first rule this stalk breaks, as (key relative to the body, message), or None.
 
-        The loader and the builder (tdem.build.stalk) both ask this, so they
+        The loader and the builder (tdem.specimen.stalk) both ask this, so they
         accept the same stalks: the declared ranges, then the geometry the
         builder needs (a pith left inside the cortex, room for a ring and for
         the largest pith spheres, a section round enough) and the options that

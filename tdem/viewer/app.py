@@ -25,8 +25,8 @@ import numpy as np
 
 from tdem import io as tio
 from tdem.viewer import colours
-from tdem.viewer.geometry import quat_z_to
-from tdem.viewer.replay import SnapshotSeries, ratio_of
+from tdem.output.geometry import quat_z_to
+from tdem.output.snapshots import SnapshotSeries, ratio_of
 
 MM_PER_M = 1e3
 # Above this many spheres, instanced meshes get slow in the browser: points instead.
@@ -865,12 +865,9 @@ def _stalk_axis(scene) -> Optional[np.ndarray]:
 def default_speed_scale(scene) -> float:
     """Top of the speed colour scale: twice the loading platen's speed (particles
     next to it move about as fast), or 0.1 m/s without a moving platen."""
-    for w in getattr(scene, "walls", ()):
-        if w.role == "loading":
-            v = float(np.linalg.norm(w.velocity_m_per_s))
-            if v > 0:
-                return 2.0 * v
-    return 0.1
+    w = scene.loading_wall if scene is not None else None
+    v = float(np.linalg.norm(w.velocity_m_per_s)) if w is not None else 0.0
+    return 2.0 * v if v > 0 else 0.1
 
 
 # --------------------------------------------------------------------------- serve

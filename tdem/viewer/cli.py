@@ -74,7 +74,7 @@ def run_view(args) -> int:
     _sigterm_as_interrupt()
 
     if target.is_dir():
-        from tdem.viewer.replay import read_snapshots
+        from tdem.output.snapshots import read_snapshots
 
         if args.overrides:
             raise SceneError(f"--set applies to a scene file; {target} is a run folder to replay")

@@ -8,8 +8,9 @@ from __future__ import annotations
 
 import numpy as np
 
-REGION_NAMES = ("free", "cortex", "pith")
-# Index = region code (0 free, 1 cortex, 2 pith). Cortex green like a stalk
+from tdem.regions import REGION_NAMES
+
+# Index = region code (tdem.regions). Cortex green like a stalk
 # skin, pith a pale straw; chosen far apart in hue so that a screenshot test
 # can tell them apart after the renderer's shading.
 REGION_RGB = np.array(
@@ -115,7 +116,7 @@ def speed_legend_html(scale_m_per_s: float) -> str:
 def region_legend_html() -> str:
     items = "".join(
         f'<span style="margin-right:1em"><span style="color:{_css(REGION_RGB[k])}">&#9679;</span> {name}</span>'
-        for k, name in enumerate(REGION_NAMES)
+        for k, name in sorted(REGION_NAMES.items())
         if name != "free"
     )
     return f'<div style="font-size:0.8em;padding:0 0.5em">{items}</div>'

@@ -51,7 +51,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import sparse
 
-from tdem.build.bonds import pairs_within
+from tdem.specimen.bonds import pairs_within
 
 
 class PackingFailed(Exception):

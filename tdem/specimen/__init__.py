@@ -13,8 +13,7 @@ import numpy as np
 
 from tdem.scene.schema import ParticleBody, Scene, StalkBody
 
-REGION_FREE, REGION_CORTEX, REGION_PITH = 0, 1, 2
-REGION_NAMES = {REGION_FREE: "free", REGION_CORTEX: "cortex", REGION_PITH: "pith"}
+from tdem.regions import REGION_CORTEX, REGION_FREE, REGION_NAMES, REGION_PITH  # noqa: F401  (re-exported)
 
 
 @dataclass
@@ -56,7 +55,7 @@ def assemble(scene: Scene, cache_dir=None) -> Assembly:
                 explicit_bonds.append(np.asarray(body.bonds, np.int64).reshape(-1, 2) + offset)
             info["bodies"].append({"kind": "particles", "n_particles": n})
         elif isinstance(body, StalkBody):
-            from tdem.build.stalk import build_stalk
+            from tdem.specimen.stalk import build_stalk
 
             pack = build_stalk(body, seed=scene.simulation.seed, cache_dir=cache_dir)
             n = pack.radius.shape[0]

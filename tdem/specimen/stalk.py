@@ -39,7 +39,7 @@ paper's "filling rate", 43.3 %), or else ``target_solid_fraction`` x the
 cylinder inside the cortex (radius r2 - r3). With ``count`` on both modes
 the builder draws exactly those numbers and scales every radius by one
 factor so the volume is the target (``pith_radius_scale`` in the info).
-Two packings (see :mod:`tdem.build.pith`):
+Two packings (see :mod:`tdem.specimen.pith`):
 
 - ``packing = "overlap_free"``: inside the cortex (points farther than
   2 r3 from the surface), overlaps under ``overlap_tolerance``; no pith
@@ -58,7 +58,7 @@ cyclic permutation (keeping handedness): ``axis = "x"`` sends local
 first axis (2a) along global y; ``"y"`` sends local x, y, z to global z, x, y;
 ``"z"`` is the identity. The stalk's geometric centre goes to ``center``.
 
-Packings are cached on disk (:mod:`tdem.build.cache`) in local coordinates,
+Packings are cached on disk (:mod:`tdem.specimen.cache`) in local coordinates,
 so moving or turning a stalk reuses its packing.
 """
 from __future__ import annotations
@@ -71,9 +71,9 @@ from typing import Optional, Union
 
 import numpy as np
 
-from tdem.build.bonds import find_bond_pairs
-from tdem.build.cache import cache_key, cached
-from tdem.build.pith import (
+from tdem.specimen.bonds import find_bond_pairs
+from tdem.specimen.cache import cache_key, cached
+from tdem.specimen.pith import (
     release_to_rest,
     PackingFailed,
     PithRegion,
@@ -84,10 +84,9 @@ from tdem.build.pith import (
     truncated_normal,
 )
 from tdem.errors import SceneError
+from tdem.regions import REGION_CORTEX, REGION_PITH
 from tdem.scene.schema import StalkBody
 
-REGION_CORTEX = 1
-REGION_PITH = 2
 MODE_CORTEX, MODE_SMALL, MODE_LARGE = 0, 1, 2
 
 

@@ -31,7 +31,7 @@ import numpy as np
 
 from tdem import io as tio
 from tdem.engine.bond_law import failure_ratio
-from tdem.viewer.geometry import wall_corners
+from tdem.output.geometry import wall_corners
 
 PVD_NAME = "series.pvd"
 PARTS = ("particles", "bonds", "walls")
