@@ -3,7 +3,7 @@
     python benchmarks/prepare_packings.py [--scene scenes/orss_paper.toml] [--seeds 27] [--ship]
 
 --ship copies each packing into scenes/packings/, where every checkout finds it
-(tdem.build.cache): for packings too slow to build on a user's first run.
+(tdem.specimen.cache): for packings too slow to build on a user's first run.
 
 The cache is TDEM_CACHE_DIR (default .tdem-cache beside the repository, as for
 the tests and benchmarks); carry that folder to the GPU machine.
@@ -29,7 +29,7 @@ def main(argv=None) -> int:
     p.add_argument("--ship", action="store_true", help="copy the packings into scenes/packings/")
     args = p.parse_args(argv)
 
-    from tdem.build import assemble
+    from tdem.specimen import assemble
     from tdem.scene import load_scene
 
     for seed in range(1, args.seeds + 1):
@@ -39,7 +39,7 @@ def main(argv=None) -> int:
         if args.ship:
             import shutil
 
-            from tdem.build.cache import SHIPPED_DIR, default_cache_dir
+            from tdem.specimen.cache import SHIPPED_DIR, default_cache_dir
 
             key = a.info["stalk"]["cache_key"]
             SHIPPED_DIR.mkdir(parents=True, exist_ok=True)
