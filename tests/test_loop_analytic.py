@@ -270,8 +270,17 @@ def _write_specs(tmp_path, specs):
     return [str(syn.write_csv(tmp_path / f"{s.name}.csv", s)) for s in specs]
 
 
-def test_cli_without_free_prints_defaults_and_writes_a_complete_report(tmp_path, capsys):
+def test_cli_without_free_prints_defaults_and_writes_a_complete_report(tmp_path, capsys, monkeypatch):
     from tdem.cli import main
+
+    real_config = lp.LoopConfig
+
+    def analytic_config(*args, **kw):
+        # the command line cannot name a Python runner: the loop it builds gets the stand-in
+        kw.update(runner=analytic_runner, workers=1)
+        return real_config(*args, **kw)
+
+    monkeypatch.setattr(lp, "LoopConfig", analytic_config)
 
     files = _write_specs(tmp_path, specimens())
     out = tmp_path / "out"
