@@ -12,7 +12,7 @@ import dataclasses
 from pathlib import Path
 
 from tdem.errors import DataError
-from tdem.loop.config import LoopConfig
+from tdem.loop.config import LOOP_FILE_KEYS, LoopConfig
 from tdem.measure.cli import parse_trigger
 from tdem.measure.curve import TRIGGER_FRACTION, bin_curve
 
@@ -98,8 +98,7 @@ def _setting(cli_value, conf: dict, key: str, kind, where: str):
     return kind(value)
 
 
-_LOOP_KEYS = {"free", "effects", "levels", "seeds", "level_seeds", "cross_validate", "holdout", "set", "workers", "verify_runs", "alpha",
-              "n_bins", "n_grid", "null_replicates", "trigger", "geometry"}
+_LOOP_KEYS = set(LOOP_FILE_KEYS)
 _CALIBRATION_KEYS = {"free"}
 
 

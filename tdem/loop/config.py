@@ -23,6 +23,28 @@ def default_cache_dir(out_dir=None) -> Path:
     return Path(out_dir if out_dir is not None else ".") / CACHE_FOLDER
 
 
+# The keys of a [loop] file, each with its one-line doc (docs/scene-keys.md lists them, generated);
+# a key that sets a LoopConfig field takes that field's default when absent
+LOOP_FILE_KEYS = {
+    "free": "base parameters: a list of scene keys (bounds from the scene), or a table {key = [lo, hi]}",
+    "effects": "catalogue effects to try, a list of names (default: every fitted one; tdem loop --list-effects)",
+    "levels": "surrogate design levels per in-specimen scene key, {key = [v1, v2]}",
+    "seeds": "packing seeds of the model's centre runs",
+    "level_seeds": "how many of the seeds run at each design level",
+    "cross_validate": "leave-one-out gate on the fitting specimens (needs 3 or more)",
+    "holdout": "the last N specimens are held out of the fit",
+    "set": "--set overrides for every simulation, a list of 'KEY=VALUE'",
+    "workers": "parallel simulations (spawn processes)",
+    "verify_runs": "simulations of the fitted models (the first N seeds) to check the surrogate",
+    "alpha": "significance level before Bonferroni",
+    "n_bins": "displacement bins of the residual statistic",
+    "n_grid": "points of the surrogate's displacement grid",
+    "null_replicates": "parametric-bootstrap replicates of the null gate and the intervals",
+    "trigger": "first-contact force for data and model, e.g. '0.05 N' (default: 2 % of the mean peak)",
+    "geometry": "CSV/TSV of measured specimen geometry (columns specimen, diameter in mm), used, not fitted",
+}
+
+
 @dataclass
 class LoopConfig:
     """The loop's settings. These defaults are the only ones: ``tdem loop`` and its

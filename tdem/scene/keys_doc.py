@@ -87,7 +87,28 @@ def render() -> str:
                 _section(f'{table.title} with kind = "{kind}"', table, out)
         elif isinstance(node, ArrayOf):
             _section(node.item.title, node.item, out)
+    _other_files(out)
     return "\n".join(out) + "\n"
+
+
+def _other_files(out: List[str]) -> None:
+    """The study-file and loop-file tables, from their own declarations (doe/study.py, loop/config.py)."""
+    from tdem.doe.study import DESIGN_KEYS, FACTOR_KEYS, STUDY_KEYS
+    from tdem.loop.config import LOOP_FILE_KEYS
+
+    out += ["", "# Study files (`tdem doe`, `tdem calibrate`)", "",
+            "Declared in `tdem/doe/study.py`; a factor's `key` is a scene key above."]
+    for title, keys in (("[study]", STUDY_KEYS), ("[design]", DESIGN_KEYS), ("[[factor]]", FACTOR_KEYS)):
+        _plain_section(title, keys, out)
+    out += ["", "# Loop files (`tdem loop --config FILE`)", "",
+            "Declared in `tdem/loop/config.py`; a key that is also a command-line option takes the "
+            "option's value when both are given, and `LoopConfig`'s default when neither is."]
+    _plain_section("[loop]", LOOP_FILE_KEYS, out)
+
+
+def _plain_section(title: str, keys: dict, out: List[str]) -> None:
+    out += ["", f"## {title}", "", "| key | description |", "| --- | --- |"]
+    out += [f"| `{name}` | {_cell(doc)} |" for name, doc in keys.items()]
 
 
 def main(argv=None) -> int:
