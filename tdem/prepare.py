@@ -162,6 +162,18 @@ def material_tables(scene: Scene) -> dict:
     return t
 
 
+def _wall_overlaps(scene: Scene, x: np.ndarray, r: np.ndarray) -> dict:
+    """Largest overlap of a sphere with a wall, in m and over its radius (0 when none touches)."""
+    deepest_m, deepest_ratio = 0.0, 0.0
+    for w in scene.walls:
+        n = np.asarray(w.normal, dtype=float)
+        overlap = r - (x - np.asarray(w.point_m)) @ (n / np.linalg.norm(n))
+        if len(overlap) and float(overlap.max()) > 0.0:
+            deepest_m = max(deepest_m, float(overlap.max()))
+            deepest_ratio = max(deepest_ratio, float(np.max(overlap / r)))
+    return {"max_initial_wall_overlap_m": deepest_m, "max_initial_wall_overlap_ratio": deepest_ratio}
+
+
 def initial_contact_state(scene: Scene, assembly) -> dict:
     """Overlaps and pith pressure of the packing as built, before any step.
 
@@ -176,7 +188,8 @@ def initial_contact_state(scene: Scene, assembly) -> dict:
 
     pairs = pairs_within(x, r, 1.0, 0.0, sort=False)
     out = {"n_overlapping_pairs": 0, "mean_initial_overlap_m": 0.0, "max_initial_overlap_m": 0.0,
-           "mean_initial_overlap_ratio": 0.0, "pith_pressure_Pa": None}
+           "mean_initial_overlap_ratio": 0.0, "max_initial_overlap_ratio": 0.0, "pith_pressure_Pa": None,
+           **_wall_overlaps(scene, x, r)}
     if not len(pairs):
         return out
     i, j = pairs[:, 0], pairs[:, 1]
@@ -188,7 +201,8 @@ def initial_contact_state(scene: Scene, assembly) -> dict:
         return out
     out.update(n_overlapping_pairs=int(len(i)), mean_initial_overlap_m=float(delta.mean()),
                max_initial_overlap_m=float(delta.max()),
-               mean_initial_overlap_ratio=float(np.mean(delta / np.minimum(r[i], r[j]))))
+               mean_initial_overlap_ratio=float(np.mean(delta / np.minimum(r[i], r[j]))),
+               max_initial_overlap_ratio=float(np.max(delta / np.minimum(r[i], r[j]))))
     stalk = assembly.info.get("stalk")
     if stalk and stalk.get("pith_semi_axes_m"):
         e_star = material_tables(scene)["e_star"][assembly.material[i], assembly.material[j]]

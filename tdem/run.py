@@ -280,7 +280,8 @@ class Recorder:
         self.initial_bonds = sim.n_bonds
         from tdem.prepare import initial_contact_state
 
-        self.initial_contacts = initial_contact_state(scene, sim.assembly) if sim.assembly.info.get("stalk") else None
+        # resting contacts a packing starts with (a settled packing from another code, a dense pith)
+        self.initial_contacts = initial_contact_state(scene, sim.assembly)
 
     def _marks(self, n: int) -> list:
         if n <= 0:

@@ -521,6 +521,39 @@ def test_particle_in_file_overlapping_wall_names_line(tmp_path):
     assert "bodies.0.file" in message and "packing.csv line 4" in message and "overlaps wall 'floor'" in message
 
 
+def _resting_scene(tmp_path, rows):
+    (tmp_path / "data").mkdir(parents=True, exist_ok=True)
+    (tmp_path / "data" / "packing.csv").write_text("x,y,z,radius\n" + rows)
+    return edited(PARTICLE_FILE_SCENE, ('bonds = "../data/bonds.csv"\n', ""))
+
+
+def test_a_settled_packing_resting_on_its_wall_loads_and_reports_its_overlaps(tmp_path):
+    # settled in another code: 1 mm spheres sit 1 um into the floor (0.1 % of the radius)
+    # and 2 um into each other (0.2 %), as Hertz contacts at rest under gravity do
+    text = _resting_scene(tmp_path, "0,0,0.000999,0.001\n0,0,0.002997,0.001\n")
+    scene = load_scene(write(tmp_path, text, "scenes/x.toml"))
+    from tdem.prepare import initial_contact_state
+    from tdem.specimen import assemble
+
+    state = initial_contact_state(scene, assemble(scene))
+    assert state["max_initial_wall_overlap_m"] == pytest.approx(1e-6, rel=1e-6)
+    assert state["max_initial_wall_overlap_ratio"] == pytest.approx(1e-3, rel=1e-6)
+    assert state["max_initial_overlap_m"] == pytest.approx(2e-6, rel=1e-6)
+    assert state["n_overlapping_pairs"] == 1
+
+
+def test_interpenetration_beyond_a_resting_contact_is_refused(tmp_path):
+    # 20 um into the floor: 2 % of the radius, twice what a resting contact may have
+    message = error_of(tmp_path, _resting_scene(tmp_path, "0,0,0.00098,0.001\n"), name="scenes/x.toml")
+    assert "packing.csv line 2" in message and "overlaps wall 'floor' by 2e-05 m" in message
+    assert "more than 1% of its radius" in message
+    # two spheres 0.1 mm into each other: 10 % of the smaller radius
+    message = error_of(tmp_path, _resting_scene(tmp_path, "0,0,0.002,0.001\n0,0,0.0039,0.001\n"),
+                       name="scenes/x.toml")
+    assert "packing.csv lines 2 and 3" in message and "particles 0 and 1 overlap by 0.0001 m" in message
+    assert "10.0% of the smaller radius" in message
+
+
 def test_missing_interaction_pair(tmp_path):
     text = EXAMPLE.replace('[[interactions]]\nmaterials = ["glass", "steel"]\nrestitution = 0.5\n'
                            'static_friction = 0.3\n', "")

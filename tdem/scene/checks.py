@@ -11,6 +11,11 @@ from tdem.scene.convert import Context, suggest
 from tdem.scene.schema import ParticleBody, StalkBody
 
 _TOUCH_TOLERANCE = 1e-9
+# A packing settled in another code (LIGGGHTS, EDEM, LAMMPS) rests on its walls and on itself with
+# Hertz overlaps of about 0.1 % of a radius: those are contacts, and the run starts from them.
+# Deeper than this share of the (smaller) radius is interpenetration, which the contact law would
+# fire apart in the first steps: refused. summary.json reports the largest overlaps found.
+RESTING_OVERLAP_FRACTION = 0.01
 
 
 _STALK_FRAME = {
@@ -30,7 +35,7 @@ def check_particles_clear_of_walls(body_path: str, positions, radii, lines, file
                                     ctx: Context) -> None:
     for wall in walls:
         distance = (positions - np.asarray(wall.point_m)) @ np.asarray(wall.normal)
-        inside = np.flatnonzero(distance < radii * (1.0 - _TOUCH_TOLERANCE))
+        inside = np.flatnonzero(distance < radii * (1.0 - RESTING_OVERLAP_FRACTION))
         if inside.size:
             k = int(inside[0])
             if lines is None:
@@ -39,9 +44,36 @@ def check_particles_clear_of_walls(body_path: str, positions, radii, lines, file
                 where = f"{ctx.at(body_path + '.file')}, {file_name} line {lines[k]}"
             raise SceneError(
                 f"{where}: particle {k} at {tuple(round(float(v), 9) for v in positions[k])} m with radius "
-                f"{radii[k]:g} m overlaps wall '{wall.name}' (distance from its plane {distance[k]:g} m < radius); "
-                f"move the particle or the wall"
+                f"{radii[k]:g} m overlaps wall '{wall.name}' by {radii[k] - distance[k]:g} m, more than "
+                f"{RESTING_OVERLAP_FRACTION:.0%} of its radius (a resting contact); move the particle or the wall"
             )
+
+
+def check_particles_apart(body_path: str, positions, radii, lines, file_name, ctx: Context) -> None:
+    """Refuse two particles of a body that interpenetrate by more than a resting contact does."""
+    from scipy.spatial import cKDTree
+
+    if len(radii) < 2:
+        return
+    pairs = cKDTree(positions).query_pairs(2.0 * float(np.max(radii)), output_type="ndarray")
+    if not len(pairs):
+        return
+    i, j = pairs[:, 0], pairs[:, 1]
+    overlap = radii[i] + radii[j] - np.linalg.norm(positions[j] - positions[i], axis=1)
+    ratio = overlap / np.minimum(radii[i], radii[j])
+    bad = np.flatnonzero(ratio > RESTING_OVERLAP_FRACTION)
+    if bad.size:
+        k = int(bad[np.argmax(ratio[bad])])
+        a, b = sorted((int(i[k]), int(j[k])))
+        if lines is None:
+            where = ctx.at(f"{body_path}.positions[{b}]")
+        else:
+            where = f"{ctx.at(body_path + '.file')}, {file_name} lines {lines[a]} and {lines[b]}"
+        raise SceneError(
+            f"{where}: particles {a} and {b} overlap by {overlap[k]:g} m, {ratio[k]:.1%} of the smaller radius "
+            f"({bad.size} pair(s) above {RESTING_OVERLAP_FRACTION:.0%}, the most a resting contact has); "
+            f"move them apart or settle the packing first"
+        )
 
 
 def check_stalk_clear_of_walls(body_path: str, s: StalkBody, walls, ctx: Context) -> None:

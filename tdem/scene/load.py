@@ -20,7 +20,8 @@ from typing import Mapping, Optional, Sequence, Union
 
 from tdem.errors import SceneError
 from tdem.scene.canonical import canonical_scene, scene_digest, scene_hash
-from tdem.scene.checks import (check_interactions, check_material_names, check_particles_clear_of_walls,
+from tdem.scene.checks import (check_interactions, check_material_names, check_particles_apart,
+                               check_particles_clear_of_walls,
                                check_stalk_clear_of_walls)
 from tdem.scene.convert import Context, convert, read_table, unknown_key
 from tdem.scene.declare import (AT_LEAST_ONE, AT_LEAST_THREE, BELOW_ONE, FRACTION_CLOSED, FRACTION_OPEN,
@@ -90,6 +91,7 @@ def _check_across(materials, interactions, bodies, placed, walls, ctx: Context) 
             check_stalk_clear_of_walls(path, body, walls, ctx)
         else:
             check_particles_clear_of_walls(path, *arrays, walls, ctx)
+            check_particles_apart(path, *arrays, ctx)
 
 
 def scene_from_document(document: dict, source_path: Optional[str] = None,

@@ -134,7 +134,9 @@ class ParticleBody:
         "explicit bonds: a CSV file with columns i,j or a list of [i, j] (zero-based rows); unset: bonds found "
         "by search", None)
     source_file: Optional[str] = raw("CSV file of the spheres (x,y,z,radius[,vx,vy,vz,wx,wy,wz,material]), "
-                                     "relative to the scene; instead of positions and radii", None, key="file")
+                                     "relative to the scene, instead of positions and radii; settled spheres may "
+                                     "overlap walls and each other by up to 1 % of a radius (resting contacts)",
+                                     None, key="file")
 
 
 @dataclass(frozen=True)
