@@ -408,7 +408,7 @@ class Recorder:
         return summary
 
     def _curve_summary(self) -> dict:
-        from tdem.measure.curve import find_rupture, initial_stiffness
+        from tdem.measure.curve import find_rupture, find_yield, initial_stiffness
 
         scene = self.sim.scene
         rows = np.array([r[:3] for r in self.curve_rows], float) if self.curve_rows else np.zeros((0, 3))
@@ -426,6 +426,10 @@ class Recorder:
                     touched[:, 1], touched[:, 2], drop_fraction=scene.output.rupture_drop_fraction))
             except ValueError:
                 res["initial_stiffness_N_per_mm"] = None
+            # a stalk that yields rather than snaps has no 15 % drop: its knee is reported beside it
+            knee = find_yield(touched[:, 1], touched[:, 2])
+            res["yield_force_N"] = float(knee.force_N) if knee is not None else None
+            res["yield_displacement_mm"] = float(knee.displacement_mm) if knee is not None else None
         # the specimen must be at rest when the platen arrives: bonds broken and kinetic
         # energy left at the first sample with the platen touching
         contact = next((k for k, row in enumerate(self.curve_rows) if row[1] > 0.0), None)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from tdem.measure.curve import find_rupture, initial_stiffness, nrmse, post_peak_drop, resample
+from tdem.measure.curve import find_rupture, find_yield, initial_stiffness, nrmse, post_peak_drop, resample
 
 
 def stalk_curve(k=17.5, d_r=3.6, n=361, drop_to=0.5, d_max=6.0):
@@ -176,3 +176,28 @@ def test_nrmse_constant_offset_and_nan_skipping():
     assert nrmse(a, b) == pytest.approx(2.5 / 50)
     with pytest.raises(ValueError):
         nrmse(np.ones(3), np.ones(3))
+
+
+def test_yield_point_of_a_bilinear_curve_is_where_theory_puts_it():
+    # stiffness k to 2 mm, then 2 % of k: the secant over [d, d + 0.25 mm] is
+    # k ((2 - d) 0.98 / 0.25 + 0.02), below 0.1 k once d > 2 - 0.02 mm / 0.98 = 1.9796 mm
+    k = 10.0
+    d = np.arange(0.0, 4.0 + 1e-9, 0.01)
+    f = np.where(d < 2.0, k * d, 2.0 * k + 0.02 * k * (d - 2.0))
+    knee = find_yield(d, f)
+    assert knee.displacement_mm == pytest.approx(1.98) and knee.force_N == pytest.approx(19.8)
+    assert knee.stiffness_N_per_mm == pytest.approx(k)
+    assert find_rupture(d, f) is None          # it yields; no drop to call a rupture
+
+
+def test_yield_point_survives_noise_and_is_absent_where_the_slope_stays_high():
+    rng = np.random.default_rng(3)
+    k = 10.0
+    d = np.arange(0.0, 4.0 + 1e-9, 0.01)
+    f = np.where(d < 2.0, k * d, 2.0 * k + 0.02 * k * (d - 2.0)) + rng.normal(0.0, 0.05, d.size)
+    knee = find_yield(d, f)
+    assert abs(knee.displacement_mm - 1.98) <= 0.03
+    # hardening that never falls under 10 % of the initial slope: no yield point
+    assert find_yield(d, 10 * d + d ** 2) is None
+    # a window that runs past the end of the curve does not decide
+    assert find_yield(d[d <= 2.1], f[d <= 2.1]) is None

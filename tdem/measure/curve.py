@@ -29,6 +29,12 @@ Rules, in one place:
   noise and outliers) and the steepest sub-band wins. Taking the steepest
   sub-band keeps a seating toe that reaches above 10 % and a softening just
   below the peak from biasing the slope low.
+* **Yield point** (:func:`find_yield`): where the loading branch stops
+  being stiff, for curves that yield instead of snapping (no 15 % drop):
+  the first row above ``min_force_fraction`` (20 %) of the peak force from
+  which the secant slope over the next ``window_mm`` (0.25 mm) of travel is
+  below ``slope_fraction`` (10 %) of the initial stiffness (taken up to the
+  peak). A knee, not a breakage: reported beside the rupture, never as it.
 * **First contact** (:func:`contact_zero`): with a trigger force F_t, the
   specimen is in contact from the first row after the *last* row before
   the peak force whose force lies below F_t; displacement zero is the
@@ -164,6 +170,35 @@ def find_rupture(
         index=int(raw_peak),
         drop_N=float(f[peak] - stretch.min()),
     )
+
+
+@dataclass(frozen=True)
+class YieldPoint:
+    """Where a loading branch stops being stiff (:func:`find_yield`)."""
+
+    force_N: float
+    displacement_mm: float
+    index: int
+    stiffness_N_per_mm: float     # the initial stiffness the slope is compared with
+
+
+def find_yield(displacement_mm, force_N, slope_fraction: float = 0.1, window_mm: float = 0.25,
+               min_force_fraction: float = 0.2) -> Optional[YieldPoint]:
+    """The yield point (rule in the module docstring); None when the slope never falls that low."""
+    d, f = _as_curve(displacement_mm, force_N)
+    if d.size < 3 or not f.max() > 0.0:
+        return None
+    k0 = initial_stiffness(d, f, up_to="peak")
+    if not (np.isfinite(k0) and k0 > 0.0):
+        return None
+    ahead = np.searchsorted(d, d + window_mm)        # first row a window further on
+    for i in np.flatnonzero(f >= min_force_fraction * f.max()):
+        j = int(ahead[i])
+        if j >= d.size:
+            return None                               # no whole window left: not decided
+        if (f[j] - f[i]) / (d[j] - d[i]) < slope_fraction * k0:
+            return YieldPoint(float(f[i]), float(d[i]), int(i), float(k0))
+    return None
 
 
 def estimate_noise_sd(force_N) -> float:

@@ -62,6 +62,8 @@ class RunSummary:
     peak_force_N: Optional[float] = None
     rupture_drop_fraction: Optional[float] = None
     initial_stiffness_N_per_mm: Optional[float] = None
+    yield_force_N: Optional[float] = None            # the knee of a curve that yields (measure.curve.find_yield)
+    yield_displacement_mm: Optional[float] = None
     bonds_broken_before_contact: Optional[int] = None
     kinetic_energy_at_contact_J: Optional[float] = None
     contact_time_s: Optional[float] = None
