@@ -10,7 +10,7 @@ Outputs (all written atomically; see ``tdem.io``):
 - ``curve.png``: force and intact bonds against displacement;
 - ``final_state.npz``: per-particle ``position, velocity, angular_velocity,
   radius, material, region`` (and bond arrays when there are bonds);
-- ``summary.json``: counts, time step, throughput, rupture, quasi-static check;
+- ``summary.json``: counts, time step, throughput, rupture, yield point, quasi-static check;
   ``"complete": false`` when the run was interrupted or blew up.
 
 Quasi-static indicator: the largest kinetic energy of the particles divided by
