@@ -421,15 +421,16 @@ class Recorder:
             if rup is not None:
                 res["rupture_force_N"] = float(rup.force_N)
                 res["rupture_displacement_mm"] = float(rup.displacement_mm)
+            res.update(initial_stiffness_N_per_mm=None, yield_force_N=None, yield_displacement_mm=None)
             try:
                 res["initial_stiffness_N_per_mm"] = float(initial_stiffness(
                     touched[:, 1], touched[:, 2], drop_fraction=scene.output.rupture_drop_fraction))
+                # a stalk that yields rather than snaps has no 15 % drop: its knee is reported beside it
+                knee = find_yield(touched[:, 1], touched[:, 2])
             except ValueError:
-                res["initial_stiffness_N_per_mm"] = None
-            # a stalk that yields rather than snaps has no 15 % drop: its knee is reported beside it
-            knee = find_yield(touched[:, 1], touched[:, 2])
-            res["yield_force_N"] = float(knee.force_N) if knee is not None else None
-            res["yield_displacement_mm"] = float(knee.displacement_mm) if knee is not None else None
+                knee = None
+            if knee is not None:
+                res.update(yield_force_N=float(knee.force_N), yield_displacement_mm=float(knee.displacement_mm))
         # the specimen must be at rest when the platen arrives: bonds broken and kinetic
         # energy left at the first sample with the platen touching
         contact = next((k for k, row in enumerate(self.curve_rows) if row[1] > 0.0), None)

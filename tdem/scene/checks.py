@@ -31,6 +31,14 @@ def stalk_materials(s: StalkBody) -> Tuple[str, ...]:
     return tuple(dict.fromkeys((cortex, pith)))
 
 
+def _where_rows(ctx: Context, body_path: str, lines, file_name, rows) -> str:
+    """Where particles ``rows`` are written: the scene's positions entry, or the file's lines."""
+    if lines is None:
+        return ctx.at(f"{body_path}.positions[{rows[-1]}]")
+    listed = " and ".join(str(lines[k]) for k in rows)
+    return f"{ctx.at(body_path + '.file')}, {file_name} line{'s' if len(rows) > 1 else ''} {listed}"
+
+
 def check_particles_clear_of_walls(body_path: str, positions, radii, lines, file_name, walls,
                                     ctx: Context) -> None:
     for wall in walls:
@@ -38,10 +46,7 @@ def check_particles_clear_of_walls(body_path: str, positions, radii, lines, file
         inside = np.flatnonzero(distance < radii * (1.0 - RESTING_OVERLAP_FRACTION))
         if inside.size:
             k = int(inside[0])
-            if lines is None:
-                where = ctx.at(f"{body_path}.positions[{k}]")
-            else:
-                where = f"{ctx.at(body_path + '.file')}, {file_name} line {lines[k]}"
+            where = _where_rows(ctx, body_path, lines, file_name, (k,))
             raise SceneError(
                 f"{where}: particle {k} at {tuple(round(float(v), 9) for v in positions[k])} m with radius "
                 f"{radii[k]:g} m overlaps wall '{wall.name}' by {radii[k] - distance[k]:g} m, more than "
@@ -65,10 +70,7 @@ def check_particles_apart(body_path: str, positions, radii, lines, file_name, ct
     if bad.size:
         k = int(bad[np.argmax(ratio[bad])])
         a, b = sorted((int(i[k]), int(j[k])))
-        if lines is None:
-            where = ctx.at(f"{body_path}.positions[{b}]")
-        else:
-            where = f"{ctx.at(body_path + '.file')}, {file_name} lines {lines[a]} and {lines[b]}"
+        where = _where_rows(ctx, body_path, lines, file_name, (a, b))
         raise SceneError(
             f"{where}: particles {a} and {b} overlap by {overlap[k]:g} m, {ratio[k]:.1%} of the smaller radius "
             f"({bad.size} pair(s) above {RESTING_OVERLAP_FRACTION:.0%}, the most a resting contact has); "
