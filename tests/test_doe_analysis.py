@@ -182,3 +182,32 @@ def test_path_analysis_of_table6(tmp_path):
         assert centre + half == pytest.approx(cod.loc[c, "plus1"])
         assert centre == pytest.approx(cod.loc[c, "center"])
     assert "relative error" in (tmp_path / "report.md").read_text()
+
+
+def test_screening_without_enough_factorial_runs_drops_curvature_and_recovers_effects():
+    # 8-run PB for 5 factors with three runs lost (no response) and 4 centre points: the factorial
+    # rows alone cannot hold a plane plus curvature, so the centre points join the linear fit
+    from tdem.doe import designs
+    X = designs.plackett_burman(8, 5)
+    truth = np.array([3.0, -2.0, 0.0, 1.5, 0.0])
+    rng = np.random.default_rng(4)
+    rows = [dict(zip("ABCDE", x), y=10 + x @ truth + rng.normal(0, 0.01)) for x in X]
+    for lost in (0, 2, 4):
+        rows[lost]["y"] = np.nan
+    rows += [dict(zip("ABCDE", [0.0] * 5), y=10 + rng.normal(0, 0.01)) for _ in range(4)]
+    data = pd.DataFrame(rows)
+    ds = an.Dataset(data, [Factor(code=c, key="", unit="-", centre=0.0, half_range=1.0) for c in "ABCDE"], ["y"],
+                    "test")
+    res = an.analyze_screening(ds, "y")
+    assert res.curvature is None and "too few to separate curvature" in res.note
+    eff = res.effects.set_index("code")
+    np.testing.assert_allclose(eff["coef"].values, truth, atol=0.05)
+    assert set(res.significant) == {"A", "B", "D"}
+    assert res.df_error == 9 - 6
+    # losing runs 1, 3 and 5 instead leaves columns that cannot be told apart: refused, not guessed
+    from tdem.errors import DataError
+    data2 = pd.DataFrame([dict(r) for r in rows])
+    data2.loc[[0, 2, 4], "y"] = [10 + X[i] @ truth for i in (0, 2, 4)]
+    data2.loc[[1, 3, 5], "y"] = np.nan
+    with pytest.raises(DataError, match="cannot be told apart"):
+        an.analyze_screening(an.Dataset(data2, ds.factors, ["y"], "test"), "y")

@@ -46,3 +46,28 @@ def test_parsers_registered():
         main(["calibrate", "--help"])
     with pytest.raises(SystemExit):
         main(["doe", "run", "--help"])
+
+
+def test_calibrate_refuses_bad_targets_in_one_line(tmp_path, capsys):
+    for argv, words in ((["--target", "rupture_force_N=abc"], "not a number"),
+                        (["--target", "62.92", "--target", "peak_N=3+-1"], "name one of them"),
+                        (["--target", "rupture_force_N=62.92+-0"], "sd must be > 0"),
+                        (["--target", "62.92", "--validate", "1"], "at least 2 seeds")):
+        assert main(["calibrate", str(ROOT / "doe" / "calibration"), "--out", str(tmp_path / "out"),
+                     *argv]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("tdem: error:") and words in err and "\n" not in err, err
+    assert not (tmp_path / "out").exists()          # nothing half-written
+
+
+def test_shipped_calibration_studies_compute_their_path():
+    from tdem.doe.calibrate import find_studies
+    st = find_studies([ROOT / "doe" / "calibration"])
+    assert st["path"].design["from_screening"] is True
+    codes = {f.code for f in st["screening"].varied}
+    # the paper's eleven factors, the bonding range as a count, and the separation factor
+    assert codes == set("ABCDEFGHJKL") | {"M", "N"}
+    assert st["screening"].factor("M").key == "bond.target_bonds_per_particle"
+    assert st["screening"].factor("N").key == "bond.separation_factor"
+    # the paper's printed path stays as written
+    assert find_studies([ROOT / "doe"])["path"].design["from_screening"] is False

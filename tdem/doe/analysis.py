@@ -250,6 +250,7 @@ class ScreeningResult:
     intercept: float
     curvature: Optional[dict]
     n_runs: int
+    note: str = ""               # what the analysis had to leave out, and why
 
 
 def analyze_screening(ds: Dataset, response: Optional[str] = None, alpha: float = 0.05) -> ScreeningResult:
@@ -264,11 +265,24 @@ def analyze_screening(ds: Dataset, response: Optional[str] = None, alpha: float 
     frame["y"] = y
     centre = np.all(np.abs(X) < 1e-12, axis=1)
     use_curv = bool(centre.any() and (~centre).any())
+    note = ""
+    if use_curv and (~centre).sum() < len(codes) + 1:
+        # runs without a response left too few factorial points to fit the plane on them alone, and
+        # the curvature term needs that plane: without it the centre points join the linear fit
+        use_curv = False
+        note = (f"only {int((~centre).sum())} factorial runs have a value of {response}, too few to separate "
+                f"curvature from {len(codes)} main effects: no curvature term, the centre points join the "
+                f"linear fit")
     frame["ctpt"] = centre.astype(float)
     terms = [_v(c) for c in codes] + (["ctpt"] if use_curv else [])
     if len(y) <= len(terms) + 1:
         raise DataError(f"{ds.source}: {len(y)} runs with a response cannot estimate {len(terms)} terms plus an "
                         f"error; add runs or centre points")
+    design = np.column_stack([np.ones(len(y)), X] + ([centre.astype(float)] if use_curv else []))
+    if np.linalg.matrix_rank(design) < design.shape[1]:
+        raise DataError(f"{ds.source}: the {len(y)} runs with a value of {response} leave effects that cannot be "
+                        f"told apart (runs without it: {len(ds.data) - len(y)}); rerun those with a response or "
+                        f"add runs (a fold-over of the design)")
     fit = _fit("y ~ " + " + ".join(terms), frame)
     a2 = sm.stats.anova_lm(fit, typ=2)
     dfe = int(fit.df_resid)
@@ -301,7 +315,7 @@ def analyze_screening(ds: Dataset, response: Optional[str] = None, alpha: float 
     sig = [r["code"] for r in eff if r["p"] < alpha]
     sig.sort(key=lambda c: -abs(float(effects.set_index("code").loc[c, "t"])))
     return ScreeningResult(response, ds.unit(response), anova, effects, sig, alpha, t_crit, dfe,
-                           float(fit.params["Intercept"]), curvature, len(y))
+                           float(fit.params["Intercept"]), curvature, len(y), note)
 
 
 # ----------------------------------------------------------------------------- response surface

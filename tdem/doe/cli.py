@@ -63,14 +63,22 @@ def register(subparsers) -> None:
 
     c = subparsers.add_parser("calibrate", help="screening -> path -> CCD -> optimum -> validation, one report")
     c.add_argument("studies", nargs="+", help="folder holding the three study files, or the three files")
-    c.add_argument("--target", type=float, required=True, help="measured target response, e.g. 62.92 (N)")
+    c.add_argument("--target", action="append", required=True, metavar="TARGET",
+                   help="measured target: a number for the studies' first response (e.g. 62.92), or "
+                        "RESPONSE=MEAN+-SD (e.g. rupture_force_N=62.92+-8.70); repeat for a second response "
+                        "(e.g. rupture_displacement_mm=3.63+-0.73). The first drives the path")
     c.add_argument("--out", required=True, help="output folder")
-    c.add_argument("--validate", type=int, default=3, metavar="N", help="validation packing seeds (0: none)")
+    c.add_argument("--validate", type=int, default=5, metavar="N",
+                   help="validation packing seeds at the optimum (default 5; 0: none)")
+    c.add_argument("--tolerance", type=float, default=2.0, metavar="PCT",
+                   help="the verdict's allowed distance of the first target's validated mean, in %% (default 2)")
     c.add_argument("--workers", type=_positive_int, default=1)
     c.add_argument("--scheduler", default=None)
     c.add_argument("--batch", type=_positive_int, default=None, metavar="B",
                    help="design points per batched ensemble (see tdem doe run --batch)")
     c.add_argument("--alpha", type=float, default=0.05)
+    c.add_argument("--no-correction", action="store_true",
+                   help="do not re-optimise with the offset the validation measured when it misses a target")
     c.add_argument("--no-progress", action="store_true")
     c.set_defaults(func=_cmd_calibrate)
 
@@ -117,7 +125,13 @@ def _cmd_optimize(args) -> int:
 
 def _cmd_calibrate(args) -> int:
     from tdem.doe.calibrate import calibrate
+    if args.validate == 1 or args.validate < 0:
+        raise DataError(f"--validate {args.validate}: give 0 (no validation) or at least 2 seeds for an sd")
+    if not args.tolerance > 0:
+        raise DataError(f"--tolerance must be > 0 %, got {args.tolerance}")
     res = calibrate(args.studies, args.target, args.out, workers=args.workers, scheduler=args.scheduler,
-                    progress=not args.no_progress, validate=args.validate, alpha=args.alpha, batch=args.batch)
+                    progress=not args.no_progress, validate=args.validate, alpha=args.alpha, batch=args.batch,
+                    tolerance_pct=args.tolerance, correct=not args.no_correction)
+    print(res["verdict"])
     print(f"calibration report: {res['report']}")
     return 0

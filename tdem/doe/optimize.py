@@ -45,24 +45,23 @@ def desirability_target(y, lo: float, target: float, hi: float, s: float = 1.0, 
 class Solution:
     coded: np.ndarray
     actual: np.ndarray
-    predicted: float
-    desirability: float
+    predicted: float               # the first target's response
+    desirability: float            # overall: geometric mean of the partial desirabilities
+    predictions: Dict[str, float] = field(default_factory=dict)
+    partial: Dict[str, float] = field(default_factory=dict)
 
     def as_dict(self, model: SurfaceModel) -> dict:
         return {"coded": {c: float(v) for c, v in zip(model.codes, self.coded)},
                 "actual": {c: float(v) for c, v in zip(model.codes, self.actual)},
                 "units": {f.code: f.unit for f in model.factors},
-                "predicted": self.predicted, "unit": model.unit, "desirability": self.desirability}
+                "predicted": self.predicted, "unit": model.unit, "desirability": self.desirability,
+                "predictions": dict(self.predictions), "partial_desirability": dict(self.partial)}
 
 
 def optimize_target(model: SurfaceModel, target: float, lo: Optional[float] = None, hi: Optional[float] = None,
                     region=None, n_starts: int = 100, seed: int = 0, n_solutions: int = 10,
                     min_distance: float = 0.1) -> List[Solution]:
-    from scipy import optimize
-    from scipy.stats import qmc
-    k = len(model.factors)
-    region = region or model.design_region or [(-1.0, 1.0)] * k
-    bounds = np.array(region, dtype=float)
+    """One response to one target value; limits default to the observed range."""
     ymin, ymax = float(np.min(model.y)), float(np.max(model.y))
     lo = min(ymin, target) if lo is None else float(lo)
     hi = max(ymax, target) if hi is None else float(hi)
@@ -70,46 +69,75 @@ def optimize_target(model: SurfaceModel, target: float, lo: Optional[float] = No
         raise DataError(f"target {target:g} {model.unit} lies outside the desirability limits [{lo:g}, {hi:g}] {model.unit}")
     if lo == hi:
         raise DataError("desirability limits are equal; give lower and upper limits around the target")
+    return optimize_targets([model], [(target, lo, hi)], region, n_starts, seed, n_solutions, min_distance)
 
-    b0, b, B = model.quadratic_form()
 
-    def y_and_grad(x):
-        return b0 + b @ x + x @ B @ x, b + 2 * B @ x
+def optimize_targets(models: Sequence[SurfaceModel], goals: Sequence[tuple], region=None, n_starts: int = 100,
+                     seed: int = 0, n_solutions: int = 10, min_distance: float = 0.1) -> List[Solution]:
+    """Settings that maximise the overall desirability D = (d_1 ... d_n)^(1/n) (Derringer-Suich).
 
-    def neg_d_and_grad(x):
-        y, g = y_and_grad(x)
-        if lo <= y <= target and target > lo:
-            return -(y - lo) / (target - lo), -g / (target - lo)
-        if target < y <= hi and hi > target:
-            return -(hi - y) / (hi - target), g / (hi - target)
-        return 0.0, np.zeros_like(x)
+    ``models`` share one design (the same factors, in one order); ``goals``
+    holds (target, lo, hi) per model. Every start first walks down the sum
+    of squared scaled distances to the targets (smooth, never flat), then
+    climbs D itself, so starts where some d_i = 0 still arrive.
+    """
+    from scipy import optimize
+    from scipy.stats import qmc
+    m0 = models[0]
+    for m in models[1:]:
+        if m.codes != m0.codes:
+            raise DataError(f"the models of {m0.response} and {m.response} have different factors "
+                            f"({', '.join(m0.codes)} against {', '.join(m.codes)}); fit them to one design")
+    k = len(m0.factors)
+    region = region or m0.design_region or [(-1.0, 1.0)] * k
+    bounds = np.array(region, dtype=float)
+    forms = [m.quadratic_form() for m in models]
+    goals = [(float(t), float(lo), float(hi)) for t, lo, hi in goals]
+    scales = [max(hi - t, t - lo) or 1.0 for t, lo, hi in goals]
 
-    def neg_d(x):
-        return neg_d_and_grad(x)[0]
+    def predict(x):
+        return np.array([b0 + b @ x + x @ B @ x for b0, b, B in forms])
 
-    def sq_and_grad(x):
-        y, g = y_and_grad(x)
-        return (y - target) ** 2, 2 * (y - target) * g
+    def overall(x):
+        y = predict(x)
+        d = [float(desirability_target([yi], lo, t, hi)[0]) for yi, (t, lo, hi) in zip(y, goals)]
+        return float(np.prod(d)) ** (1.0 / len(d)), d, y
+
+    def distance_and_grad(x):
+        val, grad = 0.0, np.zeros_like(x)
+        for (b0, b, B), (t, _, _), s in zip(forms, goals, scales):
+            r = (b0 + b @ x + x @ B @ x - t) / s
+            val += r * r
+            grad += 2 * r * (b + 2 * B @ x) / s
+        return val, grad
 
     starts = qmc.scale(qmc.LatinHypercube(d=k, seed=seed).random(n_starts), bounds[:, 0], bounds[:, 1])
     found = []
     for x0 in starts:
-        if neg_d(x0) == 0:
-            # d is flat (zero) outside the limits: walk towards the target on the squared distance first
-            x0 = np.clip(optimize.minimize(sq_and_grad, x0, jac=True, method="L-BFGS-B", bounds=bounds).x,
-                         bounds[:, 0], bounds[:, 1])
-        r = optimize.minimize(neg_d_and_grad, x0, jac=True, method="L-BFGS-B", bounds=bounds)
-        x = np.clip(r.x, bounds[:, 0], bounds[:, 1])
+        x = np.clip(optimize.minimize(distance_and_grad, x0, jac=True, method="L-BFGS-B", bounds=bounds).x,
+                    bounds[:, 0], bounds[:, 1])
+        if len(models) > 1 or overall(x)[0] < 1.0:
+            # D is piecewise smooth: a derivative-free polish from where the distance walk ended
+            r = optimize.minimize(lambda z: -overall(np.clip(z, bounds[:, 0], bounds[:, 1]))[0], x,
+                                  method="Powell", bounds=bounds, options={"xtol": 1e-6, "ftol": 1e-9})
+            if -r.fun > overall(x)[0] + 1e-12:      # D is flat (0) far from the targets: keep the walk's end
+                x = np.clip(r.x, bounds[:, 0], bounds[:, 1])
         found.append(x)
     found = np.array(found)
-    pred = model.predict_coded(found)
-    d = desirability_target(pred, lo, target, hi)
-    order = np.lexsort((np.linalg.norm(found, axis=1), -np.round(d, 6)))
+    scored = [overall(x) for x in found]
+    dvals = np.array([s[0] for s in scored])
+    dist = np.array([distance_and_grad(x)[0] for x in found])
+    # best D first; among equal D (all 0 when no setting reaches every target's limits) the nearest to the
+    # targets; then the nearest to the design centre, where the model is best supported
+    order = np.lexsort((np.linalg.norm(found, axis=1), np.round(dist, 9), -np.round(dvals, 6)))
     sols: List[Solution] = []
     for i in order:
         if any(np.linalg.norm(found[i] - s.coded) < min_distance for s in sols):
             continue
-        sols.append(Solution(found[i], model.to_actual(found[i][None, :])[0], float(pred[i]), float(d[i])))
+        D, d, y = scored[i]
+        sols.append(Solution(found[i], m0.to_actual(found[i][None, :])[0], float(y[0]), float(D),
+                             {m.response: float(v) for m, v in zip(models, y)},
+                             {m.response: float(v) for m, v in zip(models, d)}))
         if len(sols) >= n_solutions:
             break
     return sols
@@ -224,8 +252,17 @@ def validation_specs(study: Study, model: SurfaceModel, actual: np.ndarray, n: i
 
 def validate(model: SurfaceModel, actual: np.ndarray, n: int, out_dir, target: float, runner=None, workers: int = 1,
              scheduler=None, progress: bool = True, first_seed: int = 1001) -> Validation:
+    return validate_models([model], actual, n, out_dir, [target], runner, workers, scheduler, progress,
+                           first_seed)[model.response]
+
+
+def validate_models(models: Sequence[SurfaceModel], actual: np.ndarray, n: int, out_dir, targets: Sequence[float],
+                    runner=None, workers: int = 1, scheduler=None, progress: bool = True,
+                    first_seed: int = 1001) -> Dict[str, Validation]:
+    """N fresh packings at one setting; per model's response, the statistics against its target."""
     from dataclasses import replace
     from tdem.doe.sweep import run_specs
+    model = models[0]
     if not model.study:
         raise DataError("validation runs need a model fitted to a sweep (its study names the scene and factor keys); "
                         "this model came from a plain table")
@@ -235,25 +272,28 @@ def validate(model: SurfaceModel, actual: np.ndarray, n: int, out_dir, target: f
                      factors=tuple(replace(f, vary=f.code in model.codes) for f in study.factors))
     specs = validation_specs(vstudy, model, actual, n, first_seed)
     run_specs(vstudy, out_dir, workers=workers, scheduler=scheduler, runner=runner, progress=progress,
-                    specs=specs)
+              specs=specs)
     from tdem.runs.store import RunStore
     store = RunStore(out_dir, [f.code for f in vstudy.varied], vstudy.responses)
     try:
         rows = {r["run_id"]: r for r in store.rows()}
     finally:
         store.close()
-    vals, seeds, failed = [], [], {}
-    for s in specs:
-        r = rows.get(s.run_id)
-        if r and r["status"] == "ok" and r.get(model.response) is not None:
-            vals.append(float(r[model.response]))
-            seeds.append(s.seed)
-        else:
-            failed[s.run_id] = (r or {}).get("error") or "no result"
-    pred = float(model.predict_actual(actual[None, :])[0])
-    v = validation_stats(vals, target, pred, seeds)
-    v.failed = failed
-    return v
+    out = {}
+    for m, target in zip(models, targets):
+        vals, seeds, failed = [], [], {}
+        for s in specs:
+            r = rows.get(s.run_id)
+            if r and r["status"] == "ok" and r.get(m.response) is not None:
+                vals.append(float(r[m.response]))
+                seeds.append(s.seed)
+            else:
+                failed[s.run_id] = (r or {}).get("error") or f"no {m.response}"
+        pred = float(m.predict_actual(actual[None, :])[0])
+        v = validation_stats(vals, target, pred, seeds)
+        v.failed = failed
+        out[m.response] = v
+    return out
 
 
 def report_lines(model: SurfaceModel, target: float, sols: List[Solution], at=None, validation: Optional[Validation] = None,

@@ -106,7 +106,7 @@ def _screening(ds, response, out, alpha, plots_on, target) -> AnalysisOutput:
         files.append(plots.main_effects(ds, sc, out / "main_effects.png"))
     u = sc.unit
     lines = [f"# Screening analysis: {response}", "", f"Data: `{ds.source}` ({sc.n_runs} runs with a response). "
-             + ds.note(response),
+             + ds.note(response) + (f" Note: {sc.note}." if sc.note else ""),
              "", "## Factors", "", _factor_table(ds.factors), "",
              f"## ANOVA (type-2 sums of squares, curvature = centre-point indicator; response in {u})", "",
              an.anova_markdown(sc.anova, u), "", "## Effects (coded units)", "",
@@ -210,7 +210,7 @@ def _path(ds, response, out, target, plots_on) -> AnalysisOutput:
     for r in pr.table.itertuples(index=False):
         vals = list(r)
         lines.append("| " + " | ".join([str(int(vals[0]))] + [f"{v:.4g}" for v in vals[1:-2]] +
-                                       [an.fmt(vals[-2]) or "not run", an.fmt(vals[-1], 4)]) + " |")
+                                       [an.fmt(vals[-2]) or "no value (see runs.csv)", an.fmt(vals[-1], 4)]) + " |")
     lines += ["", f"Best step: {pr.best_step} (relative error {pr.table['relative_error_pct'][pr.best_step]:.2f} %).",
               "Next design region (coded +-1 = neighbouring steps):", "",
               "| factor | low | centre | high | unit |", "|---|---|---|---|---|"]

@@ -33,6 +33,7 @@ error measures the scatter caused by packing, not by nothing.
 """
 from __future__ import annotations
 
+import functools
 import math
 import re
 import tomllib
@@ -61,6 +62,8 @@ class Factor:
     vary: bool = True
     step: Optional[float] = None   # path designs: actual change per step
     base: Optional[float] = None   # path designs: actual value of step 0
+    minimum: Optional[float] = None   # physical limits (actual units): a computed path stops before them
+    maximum: Optional[float] = None
 
     @property
     def low(self) -> float:
@@ -83,14 +86,15 @@ class Factor:
     def to_dict(self) -> dict:
         return {"code": self.code, "name": self.name, "key": self.key, "unit": self.unit,
                 "centre": self.centre, "half_range": self.half_range, "low": self.low,
-                "high": self.high, "vary": self.vary, "step": self.step, "base": self.base}
+                "high": self.high, "vary": self.vary, "step": self.step, "base": self.base,
+                "min": self.minimum, "max": self.maximum}
 
     @staticmethod
     def from_dict(d: dict) -> "Factor":
         return Factor(code=d["code"], key=d.get("key", ""), unit=d.get("unit", "-"),
                       centre=float(d["centre"]), half_range=float(d["half_range"]),
                       name=d.get("name", ""), vary=bool(d.get("vary", True)),
-                      step=d.get("step"), base=d.get("base"))
+                      step=d.get("step"), base=d.get("base"), minimum=d.get("min"), maximum=d.get("max"))
 
 
 def unit_label(unit: str) -> str:
@@ -241,6 +245,7 @@ def response_unit(name: str) -> str:
     return "-"
 
 
+@functools.lru_cache(maxsize=None)
 def _si_factor(unit: str) -> Optional[float]:
     """Factor from ``unit`` to SI base units, or None when pint cannot parse it."""
     if unit in ("", "-", "1"):
@@ -311,10 +316,15 @@ DESIGN_KEYS = {
     "runs": "plackett_burman: number of runs (default: the smallest for the factors)",
     "centre_points": "replicated centre runs, each with its own packing seed",
     "centre_seeds": "packing seeds of the centre points (default seed, seed + 1, ...)",
-    "n_steps": "path: steps after the base point",
+    "n_steps": "path as written: steps after the base point",
+    "max_steps": "computed path (tdem calibrate): most steps after the base point (default 12)",
     "alpha": "central_composite: axial distance, a number, 'rotatable' (default) or 'face'",
     "kind": "central_composite: circumscribed (default), inscribed or face_centred",
-    "from_screening": "path (tdem calibrate): derive the path from the screening study",
+    "max_factors": "central_composite in tdem calibrate: most factors taken from the screening (default: all significant)",
+    "max_rounds": "central_composite in tdem calibrate: designs in sequence, the next centred on a boundary optimum "
+                  "that misses the targets (default 1)",
+    "from_screening": "path (tdem calibrate): compute the path from the screening (default: true when no factor "
+                      "gives a step)",
     "key_factor": "path from screening: the factor that moves key_step_coded per step (default: largest |t|)",
     "key_step_coded": "path from screening: coded step of the key factor (default 0.25)",
 }
@@ -330,6 +340,8 @@ FACTOR_KEYS = {
     "vary": "false: held at centre, not part of the design",
     "step": "path designs: actual change per path step",
     "base": "path designs: actual value of step 0 (default low)",
+    "min": "physical lower limit (actual units): a computed path stops before crossing it",
+    "max": "physical upper limit (actual units): a computed path stops before crossing it",
 }
 _FACTOR_ALIASES = {"center": "centre"}
 
@@ -384,11 +396,15 @@ def _design_table(doc: dict, src: str) -> dict:
         raise DataError(f"{src}: [design] type {design['type']!r} is unknown; allowed: {', '.join(DESIGN_TYPES)}")
     _check_keys(design, DESIGN_KEYS, f"{src}: [design]")
     design = dict(design)
-    for k in ("runs", "centre_points", "n_steps"):
+    for k in ("runs", "centre_points", "n_steps", "max_steps", "max_factors", "max_rounds"):
         if k in design and (isinstance(design[k], bool) or not isinstance(design[k], int) or design[k] < 0):
             raise DataError(f"{src}: [design] {k} must be a non-negative integer, got {design[k]!r}")
-    if design["type"] == "path" and not design.get("n_steps"):
-        raise DataError(f"{src}: [design] type 'path' needs n_steps (number of steps after the base point)")
+    if design["type"] == "path":
+        if "from_screening" in design and not isinstance(design["from_screening"], bool):
+            raise DataError(f"{src}: [design] from_screening must be true or false")
+        if not design.get("from_screening", True) and not design.get("n_steps"):
+            raise DataError(f"{src}: [design] a path as written needs n_steps (number of steps after the base "
+                            f"point); or set from_screening = true to compute it")
     if "centre_seeds" in design:
         cs = design["centre_seeds"]
         if not isinstance(cs, list) or not all(isinstance(s, int) and not isinstance(s, bool) for s in cs):
@@ -450,8 +466,14 @@ def _factor(ft: dict, i: int, src: str) -> Factor:
     vary = ft.get("vary", True)
     if not isinstance(vary, bool):
         raise DataError(f"{where}: vary must be true or false")
+    lo, hi = _num(where, ft, "min"), _num(where, ft, "max")
+    if lo is not None and hi is not None and not hi > lo:
+        raise DataError(f"{where}: max ({hi} {unit}) must be greater than min ({lo} {unit})")
+    if not (-math.inf if lo is None else lo) <= centre <= (math.inf if hi is None else hi):
+        raise DataError(f"{where}: the centre {centre:g} {unit} lies outside min/max; the limits are physical "
+                        f"bounds and must contain the design's centre")
     return Factor(code=code, key=key, unit=unit, centre=centre, half_range=half, name=str(ft.get("name", "")),
-                  vary=vary, step=_num(where, ft, "step"), base=_num(where, ft, "base"))
+                  vary=vary, step=_num(where, ft, "step"), base=_num(where, ft, "base"), minimum=lo, maximum=hi)
 
 
 def _check_factors(factors: Sequence[Factor], design: dict, src: str) -> None:
@@ -463,7 +485,12 @@ def _check_factors(factors: Sequence[Factor], design: dict, src: str) -> None:
     for k in keys:
         if keys.count(k) > 1:
             raise DataError(f"{src}: scene key {k!r} is overridden by two factors; each key belongs to one factor")
-    if design["type"] == "path":
+    if design["type"] == "path" and "from_screening" not in design:
+        # a path that writes no steps is computed from the screening by tdem calibrate
+        design["from_screening"] = not any(f.step is not None for f in factors if f.vary)
+    if design["type"] == "path" and not design["from_screening"]:
+        if not design.get("n_steps"):
+            raise DataError(f"{src}: [design] a path as written needs n_steps (number of steps after the base point)")
         for f in factors:
             if f.vary and f.step is None:
                 raise DataError(f"{src}: factor {f.code!r} varies along the path but has no step; give step "
@@ -480,5 +507,6 @@ def study_from_doc(doc: dict, path: Path) -> Study:
     factors = tuple(_factor(ft, i, src) for i, ft in enumerate(raw))
     _check_factors(factors, design, src)
     result = Study(factors=factors, design=design, source=src, **study)
-    result.runs()   # surfaces design errors (too many factors, bad alpha) at load time
+    if not (design["type"] == "path" and design.get("from_screening") and any(f.step is None for f in result.varied)):
+        result.runs()   # surfaces design errors (too many factors, bad alpha) at load time
     return result
