@@ -590,8 +590,12 @@ def analyze_surface(ds: Dataset, response: Optional[str] = None, alpha: float = 
     frame["y"] = y
     terms = quadratic_terms(k)
     if len(y) <= len(terms) + 1:
-        raise DataError(f"{ds.source}: {len(y)} runs cannot fit a full quadratic in {k} factors "
-                        f"({len(terms) + 1} coefficients) with an error estimate; use a central composite design")
+        lost = len(ds.data) - len(y)
+        raise DataError(f"{ds.source}: {len(y)} runs with a value of {response} cannot fit a full quadratic in {k} "
+                        f"factors ({len(terms) + 1} coefficients) with an error estimate"
+                        + (f"; {lost} run(s) have none (see runs.csv: for the rupture force, curves that never "
+                           f"dropped within the stroke): narrow the region or lengthen the stroke" if lost else
+                           "; use a central composite design"))
     if region is None:
         region = [(-1.0, 1.0)] * k
     unit = ds.unit(response)

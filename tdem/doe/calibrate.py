@@ -296,7 +296,7 @@ class _Chain:
             moved = moved + more
         return cstudy, surfaces, models, sols, rounds, moved
 
-    def validation(self, models, best, n: int, first_seed: int = 1001, tag: str = ""):
+    def validation(self, models, best, n: int, first_seed: int = 1001, tag: str = "", offsets=None):
         """(per-target Validation, its folder) at the optimum; one folder per setting and seeds, so a
         rerun that lands elsewhere (new runs, new targets) keeps the old runs."""
         setting = ",".join(f"{c}={v:.9g}" for c, v in zip(models[0].codes, best.actual))
@@ -309,7 +309,9 @@ class _Chain:
         for t, m in zip(self.targets, models):
             v = vals[t.response]
             name = f"validation{tag}.png" if t.response == self.resp else f"validation{tag}_{t.response}.png"
-            plots.validation_plot(v.values, t.value, v.predicted, m.unit, t.response, self.out / "optimum" / name)
+            shift = (offsets or {}).get(t.response, 0.0)      # the corrected optimum's prediction includes it
+            plots.validation_plot(v.values, t.value, v.predicted + shift, m.unit, t.response,
+                                  self.out / "optimum" / name)
         return vals, vdir
 
     def correction(self, models, vals, n: int, tolerance_pct: float):
@@ -328,7 +330,7 @@ class _Chain:
             goals.append((t.value - offsets[t.response], lo - offsets[t.response], hi - offsets[t.response]))
         sols = optimize.optimize_targets(models, goals)
         first_seed = 1001 + n
-        vals2, vdir = self.validation(models, sols[0], n, first_seed, tag="_corrected")
+        vals2, vdir = self.validation(models, sols[0], n, first_seed, tag="_corrected", offsets=offsets)
         return {"offsets": offsets, "solutions": sols, "validations": vals2,
                 "folder": str(vdir.relative_to(self.out)), "first_seed": first_seed}
 

@@ -211,6 +211,12 @@ def _correction_lines(res) -> List[str]:
     return lines + [""]
 
 
+def _validation_count(res) -> str:
+    n = [len(next(iter(v.values())).seeds) for v in (res["validations"], (res.get("correction") or {}).get("validations"))
+         if v]
+    return "".join(f", validation {k}" for k in n)
+
+
 def write(out: Path, st: dict, res: dict, counts: dict, path_note: str, carried_note: str, alpha: float,
           tolerance_pct: float) -> Tuple[str, str]:
     """Write out/report.md and out/calibration.json; return (text, verdict line)."""
@@ -228,7 +234,7 @@ def write(out: Path, st: dict, res: dict, counts: dict, path_note: str, carried_
     lines = ["# Calibration to " + ", ".join(t.text(units[t.response]) for t in targets), "", verdict, "",
              f"Studies: screening `{st['screening'].source}`, path `{st['path'].source}`, central composite "
              f"`{st['ccd'].source}`. Output folder `{out}`. Runs: " +
-             ", ".join(f"{k} {c.n_runs}" for k, c in counts.items()) + ".", ""]
+             ", ".join(f"{k} {c.n_runs}" for k, c in counts.items()) + _validation_count(res) + ".", ""]
     lines += _screening_lines(st, res, counts, carried_note, alpha)
     lines += _path_lines(res, counts, path_note)
     lines += _ccd_lines(res, counts)

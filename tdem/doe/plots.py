@@ -140,6 +140,11 @@ def path_plot(pres, path: Path) -> Path:
     fig = _figure(6.4, 4.0)
     ax = fig.add_subplot(111)
     ax.plot(t["step"], t[pres.response], "o-", label=f"{pres.response}")
+    missing = t[t[pres.response].isna()]
+    if len(missing):
+        # steps that ran but gave no value (for the rupture force: the curve never dropped within the stroke)
+        ax.plot(missing["step"], [pres.target] * len(missing), "x", color="tab:red", ms=9,
+                label=f"no {pres.response} (see runs.csv)")
     ax.axhline(pres.target, color="tab:red", ls="--", label=f"target {pres.target:g} {pres.unit}")
     ax.set_xlabel("path step (-)")
     ax.set_ylabel(f"{pres.response} ({pres.unit})")
