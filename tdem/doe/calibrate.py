@@ -35,7 +35,7 @@ import numpy as np
 from tdem.doe import analysis as an
 from tdem.doe import calibration_report, designs, optimize, plots, report
 from tdem.doe.path import walk_path
-from tdem.doe.study import Study, load_study, unit_label
+from tdem.doe.study import Study, factor_limits, load_study, unit_label
 from tdem.doe.sweep import run_specs
 from tdem.doe.targets import Target, parse_target
 from tdem.errors import DataError
@@ -129,12 +129,7 @@ def _surface_round(cstudy: Study, sub: str, targets, sweep, analysis_dir, out: P
                                            out_dir=analysis_dir(sub, t.response), alpha=alpha).result
                 for t in targets}
     models = [surfaces[t.response].model for t in targets]
-    goals = [(t.value, *t.limits(m.y)) for t, m in zip(targets, models)]
-    for t, m, (v, lo, hi) in zip(targets, models, goals):
-        if not lo <= v <= hi or lo == hi:
-            raise DataError(f"target {t.text(m.unit)}: the desirability limits [{lo:g}, {hi:g}] {m.unit} do not "
-                            f"surround it; give its sd")
-    sols = optimize.optimize_targets(models, goals)
+    sols = optimize.optimize_targets(models, [(t.value, *t.limits(m.y)) for t, m in zip(targets, models)])
     if not sols:
         raise DataError(f"the optimiser found no setting; check the analysis in {out / sub}")
     return surfaces, models, sols
@@ -162,23 +157,17 @@ def ccd_codes(primary: an.ScreeningResult, others: Sequence[an.ScreeningResult],
 
 
 def _ccd_reach(design: dict, k: int) -> float:
-    """How far (coded) the central composite's outermost points lie from its centre."""
-    if design.get("kind", "circumscribed") in ("face_centred", "inscribed"):
-        return 1.0
-    alpha = design.get("alpha", "rotatable")
-    return designs.rotatable_alpha(k) if alpha == "rotatable" else (1.0 if alpha == "face" else float(alpha))
+    return designs.outermost_coded(k, design.get("alpha", "rotatable"), design.get("kind", "circumscribed"))
 
 
 def _within_limits(coding: dict, st: dict, k: int):
     """The CCD coding moved (or shrunk) so that no design point crosses a factor's min / max; notes."""
     reach = _ccd_reach(st["ccd"].design, k)
-    limits = {}
-    for name in ("screening", "path", "ccd"):             # later studies win, as in ccd_study
-        for f in st[name].factors:
-            limits[f.code] = (f.minimum, f.maximum, f.unit)
+    limits = factor_limits(st["screening"], st["path"], st["ccd"])
     out, notes = {}, []
     for c, (centre, half) in coding.items():
-        lo, hi, unit = limits.get(c, (None, None, ""))
+        lo, hi = limits.get(c, (None, None))
+        unit = st["screening"].factor(c).unit
         c0, h0 = centre, half
         if lo is not None and hi is not None and 2 * half * reach > hi - lo:
             half = (hi - lo) / (2 * reach)

@@ -52,7 +52,7 @@ def _ccd_words(design: dict, k: int) -> str:
         where = "axial points on the faces (alpha 1)"
     else:
         alpha = design.get("alpha", "rotatable")
-        a = designs.rotatable_alpha(k) if alpha == "rotatable" else (1.0 if alpha == "face" else float(alpha))
+        a = designs.axial_distance(k, alpha, kind)
         where = f"alpha {a:.4g} (coded, {alpha})" + (", scaled into the cube" if kind == "inscribed" else "")
     return f"{kind} central composite, {where}, {design.get('centre_points', 0)} centre points"
 

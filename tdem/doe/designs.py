@@ -86,6 +86,31 @@ def with_centre_points(matrix: np.ndarray, n_centre: int, point_type: str = "fac
     return pts
 
 
+CCD_KINDS = ("circumscribed", "inscribed", "face_centred")
+
+
+def axial_distance(k: int, alpha="rotatable", kind: str = "circumscribed") -> float:
+    """The axial distance alpha (coded) of a central composite design, before an inscribed one is scaled."""
+    if kind not in CCD_KINDS:
+        raise DataError(f"central composite kind {kind!r} is unknown; allowed: {', '.join(CCD_KINDS)}")
+    if kind == "face_centred" or alpha == "face":
+        return 1.0
+    if alpha == "rotatable":
+        return rotatable_alpha(k)
+    try:
+        a = float(alpha)
+    except (TypeError, ValueError):
+        raise DataError(f"central composite alpha {alpha!r} is not a number, 'rotatable' or 'face'") from None
+    if not a > 0:
+        raise DataError(f"central composite alpha must be > 0, got {alpha}")
+    return a
+
+
+def outermost_coded(k: int, alpha="rotatable", kind: str = "circumscribed") -> float:
+    """How far (coded) a central composite design's outermost points lie from its centre."""
+    return 1.0 if kind == "inscribed" else axial_distance(k, alpha, kind)
+
+
 def central_composite(k: int, alpha="rotatable", kind: str = "circumscribed", n_centre: int = 3) -> List[DesignPoint]:
     """Central composite design in standard order: 2^k factorial, 2k axial, centre points.
 
@@ -95,20 +120,7 @@ def central_composite(k: int, alpha="rotatable", kind: str = "circumscribed", n_
     """
     if k < 1:
         raise DataError(f"a central composite design needs at least 1 factor, got {k}")
-    kinds = ("circumscribed", "inscribed", "face_centred")
-    if kind not in kinds:
-        raise DataError(f"central composite kind {kind!r} is unknown; allowed: {', '.join(kinds)}")
-    if kind == "face_centred" or alpha == "face":
-        a = 1.0
-    elif alpha == "rotatable":
-        a = rotatable_alpha(k)
-    else:
-        try:
-            a = float(alpha)
-        except (TypeError, ValueError):
-            raise DataError(f"central composite alpha {alpha!r} is not a number, 'rotatable' or 'face'") from None
-        if not a > 0:
-            raise DataError(f"central composite alpha must be > 0, got {alpha}")
+    a = axial_distance(k, alpha, kind)
     fact = full_factorial_2level(k)
     axial = np.zeros((2 * k, k))
     for i in range(k):

@@ -65,10 +65,6 @@ def optimize_target(model: SurfaceModel, target: float, lo: Optional[float] = No
     ymin, ymax = float(np.min(model.y)), float(np.max(model.y))
     lo = min(ymin, target) if lo is None else float(lo)
     hi = max(ymax, target) if hi is None else float(hi)
-    if not lo <= target <= hi:
-        raise DataError(f"target {target:g} {model.unit} lies outside the desirability limits [{lo:g}, {hi:g}] {model.unit}")
-    if lo == hi:
-        raise DataError("desirability limits are equal; give lower and upper limits around the target")
     return optimize_targets([model], [(target, lo, hi)], region, n_starts, seed, n_solutions, min_distance)
 
 
@@ -93,6 +89,13 @@ def optimize_targets(models: Sequence[SurfaceModel], goals: Sequence[tuple], reg
     bounds = np.array(region, dtype=float)
     forms = [m.quadratic_form() for m in models]
     goals = [(float(t), float(lo), float(hi)) for t, lo, hi in goals]
+    for m, (t, lo, hi) in zip(models, goals):
+        if not lo <= t <= hi:
+            raise DataError(f"target {m.response} = {t:g} {m.unit} lies outside the desirability limits "
+                            f"[{lo:g}, {hi:g}] {m.unit}; give limits around it (with tdem calibrate: its sd)")
+        if lo == hi:
+            raise DataError(f"desirability limits of {m.response} are equal; give lower and upper limits around "
+                            f"the target (with tdem calibrate: its sd)")
     scales = [max(hi - t, t - lo) or 1.0 for t, lo, hi in goals]
 
     def predict(x):

@@ -34,7 +34,7 @@ import numpy as np
 
 from tdem.doe import analysis as an
 from tdem.doe import designs
-from tdem.doe.study import DesignRun, Study, unit_label
+from tdem.doe.study import DesignRun, Study, factor_limits, unit_label
 from tdem.errors import DataError, SceneError
 
 DEFAULT_MAX_STEPS = 12
@@ -64,11 +64,10 @@ def computed_path_study(screen_study: Study, screen: an.ScreeningResult, templat
     sign = 1 if target >= screen.intercept else -1
     steps_coded = designs.steepest_ascent_steps(coefs, sig.index(key), key_step, sign)
     base_coded = -np.sign(coefs) * sign          # corner of lowest (ascent) / highest (descent) prediction
-    limits = {f.code: (f.minimum, f.maximum) for f in template.factors}
+    limits = factor_limits(screen_study, template)
     factors = []
     for f in screen_study.factors:
-        lo, hi = limits.get(f.code, (f.minimum, f.maximum))
-        f = replace(f, minimum=lo if lo is not None else f.minimum, maximum=hi if hi is not None else f.maximum)
+        f = replace(f, minimum=limits[f.code][0], maximum=limits[f.code][1])
         if f.code in sig:
             i = sig.index(f.code)
             factors.append(replace(f, vary=True, step=float(steps_coded[i] * f.half_range),
@@ -158,8 +157,9 @@ def walk_path(screen_study: Study, screen: an.ScreeningResult, template: Study, 
                 break
         if n < 0:
             raise DataError(f"the path's base point cannot be run: {guard}")
-        if n > n_done:
+        if guard:
             study = computed_path_study(screen_study, screen, template, target, n)
+        if n > n_done:
             sweep(study)
             n_done = n
         vals = _values(out, response, n_done)

@@ -97,6 +97,16 @@ class Factor:
                       step=d.get("step"), base=d.get("base"), minimum=d.get("min"), maximum=d.get("max"))
 
 
+def factor_limits(*studies: "Study") -> Dict[str, Tuple[Optional[float], Optional[float]]]:
+    """code -> (min, max) over the studies: a limit a later study gives replaces an earlier one."""
+    limits: Dict[str, Tuple[Optional[float], Optional[float]]] = {}
+    for st in studies:
+        for f in st.factors:
+            lo, hi = limits.get(f.code, (None, None))
+            limits[f.code] = (lo if f.minimum is None else f.minimum, hi if f.maximum is None else f.maximum)
+    return limits
+
+
 def unit_label(unit: str) -> str:
     return "" if unit in ("", "-", "1") else unit
 
@@ -402,9 +412,6 @@ def _design_table(doc: dict, src: str) -> dict:
     if design["type"] == "path":
         if "from_screening" in design and not isinstance(design["from_screening"], bool):
             raise DataError(f"{src}: [design] from_screening must be true or false")
-        if not design.get("from_screening", True) and not design.get("n_steps"):
-            raise DataError(f"{src}: [design] a path as written needs n_steps (number of steps after the base "
-                            f"point); or set from_screening = true to compute it")
     if "centre_seeds" in design:
         cs = design["centre_seeds"]
         if not isinstance(cs, list) or not all(isinstance(s, int) and not isinstance(s, bool) for s in cs):
@@ -485,12 +492,10 @@ def _check_factors(factors: Sequence[Factor], design: dict, src: str) -> None:
     for k in keys:
         if keys.count(k) > 1:
             raise DataError(f"{src}: scene key {k!r} is overridden by two factors; each key belongs to one factor")
-    if design["type"] == "path" and "from_screening" not in design:
-        # a path that writes no steps is computed from the screening by tdem calibrate
-        design["from_screening"] = not any(f.step is not None for f in factors if f.vary)
     if design["type"] == "path" and not design["from_screening"]:
         if not design.get("n_steps"):
-            raise DataError(f"{src}: [design] a path as written needs n_steps (number of steps after the base point)")
+            raise DataError(f"{src}: [design] a path as written needs n_steps (number of steps after the base "
+                            f"point); or set from_screening = true to compute it")
         for f in factors:
             if f.vary and f.step is None:
                 raise DataError(f"{src}: factor {f.code!r} varies along the path but has no step; give step "
@@ -505,6 +510,9 @@ def study_from_doc(doc: dict, path: Path) -> Study:
     if not isinstance(raw, list) or not raw:
         raise DataError(f"{src}: no [[factor]] tables; give at least one factor with code, key, unit, low, high")
     factors = tuple(_factor(ft, i, src) for i, ft in enumerate(raw))
+    if design["type"] == "path" and "from_screening" not in design:
+        # a path that writes no steps is computed from the screening by tdem calibrate
+        design["from_screening"] = not any(f.step is not None for f in factors if f.vary)
     _check_factors(factors, design, src)
     result = Study(factors=factors, design=design, source=src, **study)
     if not (design["type"] == "path" and design.get("from_screening") and any(f.step is None for f in result.varied)):
