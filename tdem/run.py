@@ -282,6 +282,12 @@ class Recorder:
 
         # resting contacts a packing starts with (a settled packing from another code, a dense pith)
         self.initial_contacts = initial_contact_state(scene, sim.assembly)
+        wall = scene.walls[self.loading] if self.loading is not None else None
+        self.stop_after_rupture_mm = (None if wall is None or wall.stop_after_rupture_m is None
+                                      else 1e3 * wall.stop_after_rupture_m)
+        self.rupture_seen_mm = None         # displacement of the rupture peak, once the curve has ruptured
+        self.stopped_after_rupture = False
+        self.peak_force_N = 0.0             # the largest force so far (cheap test before the rupture rule)
 
     def _marks(self, n: int) -> list:
         if n <= 0:
@@ -324,6 +330,8 @@ class Recorder:
                     self.ke_max = max(self.ke_max, ke)
                 self.curve_rows.append((t, disp * 1e3, f, intact, ke))
                 self.last_intact = intact
+                if self.stop_after_rupture_mm is not None:
+                    self._stop_if_ruptured()
         if sim.steps in self.snap_steps and self.snapshot_writer is not None:
             self.snapshot_writer.write(sim, displacement_mm=sim.loading_displacement_m() * 1e3,
                                        force_N=sim.loading_force_N())
@@ -332,6 +340,31 @@ class Recorder:
 
             self.vtk_entries.append(write_vtu_snapshot(self.out / "vtk", len(self.vtk_entries), t, sim.state(),
                                                        sim.bonds() if sim.n_bonds else None, walls_from_sim(sim)))
+
+    def _stop_if_ruptured(self) -> None:
+        """End the run once the curve has ruptured and the platen is stop_after_rupture past the peak.
+
+        The rupture is found by the rule the summary uses, on the curve so far; the rows
+        recorded up to the stop are those of the whole stroke (the run is deterministic), so
+        a rupture found here is the one the whole stroke would report unless a later, higher
+        peak raised the 20 % floor (find_rupture) past an earlier one.
+        """
+        disp_mm, f = self.curve_rows[-1][1], self.curve_rows[-1][2]
+        if self.rupture_seen_mm is None:
+            drop = self.sim.scene.output.rupture_drop_fraction
+            if f > (1.0 - drop) * self.peak_force_N or disp_mm <= 0.0:   # no fall yet: nothing to look for
+                self.peak_force_N = max(self.peak_force_N, f)
+                return
+            from tdem.measure.curve import find_rupture
+
+            rows = np.array([r[1:3] for r in self.curve_rows if r[1] > 0.0], float)
+            rup = find_rupture(rows[:, 0], rows[:, 1], drop_fraction=drop) if len(rows) >= 3 else None
+            if rup is None:
+                return
+            self.rupture_seen_mm = rup.displacement_mm
+        if disp_mm >= self.rupture_seen_mm + self.stop_after_rupture_mm - 1e-9:
+            self.stopped_after_rupture = True
+            self.sim.end_now()
 
     def _blowup(self, what: str) -> str:
         sim = self.sim
@@ -369,6 +402,8 @@ class Recorder:
             "wall_time_s": wall_time_s,
             "particle_steps_per_s": sim.n_particles * sim.steps / max(wall_time_s, 1e-12),
             "neighbour_rebuilds": sim.n_rebuilds,
+            # the run ended stop_after_rupture past the rupture peak, before its stop_displacement
+            "stopped_after_rupture": self.stopped_after_rupture,
         }
         stalk = sim.assembly.info.get("stalk")
         if stalk:
@@ -394,6 +429,7 @@ class Recorder:
             summary["initial_contacts"] = self.initial_contacts
         if self.loading is not None:
             files.write_curve(out / "curve.csv", self.curve_rows)
+            summary["end_displacement_mm"] = self.curve_rows[-1][1] if self.curve_rows else None
             summary.update(self._curve_summary())
             if self.curve_rows:
                 files.plot_curve(self.curve_rows, summary, out / "curve.png")
@@ -474,6 +510,9 @@ def _print_summary(summary: dict, out) -> None:
     if "rupture_force_N" in summary:
         if summary["rupture_force_N"] is not None:
             lines.append(f"rupture: {summary['rupture_force_N']:.2f} N at {summary['rupture_displacement_mm']:.3f} mm")
+            if summary.get("stopped_after_rupture"):
+                d_end = summary.get("end_displacement_mm")
+                lines.append(f"stopped after the rupture at {d_end:.3f} mm of platen travel (stop_after_rupture)")
         else:
             lines.append(f"no rupture found (peak force {summary['peak_force_N'] or 0:.2f} N)")
         if summary.get("quasi_static_warning"):

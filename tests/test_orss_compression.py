@@ -56,6 +56,29 @@ def test_mini_compresses_breaks_bonds_and_ruptures(mini_run):
     assert s["quasi_static_ratio"] is not None
 
 
+def test_stop_after_rupture_ends_the_run_past_the_peak_with_the_whole_strokes_rupture(mini_run, tmp_path):
+    from tdem.run import run_scene_file
+
+    full_out, full = mini_run
+    past_mm = 0.3
+    s = run_scene_file(MINI, tmp_path, overrides=SHORT + [f"walls.1.stop_after_rupture={past_mm} mm"])
+    assert s["complete"] and s["stopped_after_rupture"] and not full["stopped_after_rupture"]
+    assert s["steps"] < full["steps"]
+    for key in ("rupture_force_N", "rupture_displacement_mm", "initial_stiffness_N_per_mm"):
+        assert s[key] == full[key], key
+    short = np.genfromtxt(tmp_path / "curve.csv", delimiter=",", names=True)
+    whole = np.genfromtxt(full_out / "curve.csv", delimiter=",", names=True)
+    # the same run cut short: its rows are the first rows of the whole stroke, bit for bit
+    assert len(short) < len(whole)
+    for name in whole.dtype.names:
+        np.testing.assert_array_equal(short[name], whole[name][:len(short)])
+    # it stopped at the first sample at least stop_after_rupture past the rupture peak
+    d = whole["displacement_mm"]
+    first = int(np.flatnonzero(d >= full["rupture_displacement_mm"] + past_mm - 1e-9)[0])
+    assert len(short) == first + 1
+    assert s["end_displacement_mm"] == pytest.approx(d[first], abs=0)
+
+
 def test_mini_specimen_is_at_rest_when_the_platen_arrives(mini_run):
     out, s = mini_run
     curve = np.genfromtxt(out / "curve.csv", delimiter=",", names=True)

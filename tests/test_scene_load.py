@@ -620,6 +620,10 @@ def test_missing_scene_file(tmp_path):
         ('stop_displacement = "4 mm"\n', "", "walls.1.stop_displacement", "a loading wall needs it"),
         ('velocity = [0, 0, "-10 mm/min"]', "velocity = [0, 0, 0]", "walls.1.velocity", "must move"),
         ('name = "platen"', 'name = "floor"', "walls.1.name", "names must be unique"),
+        ('normal = [0, 0, 2]', 'normal = [0, 0, 2]\nstop_after_rupture = "1 mm"', "walls.0.stop_after_rupture",
+         'only a wall with role = "loading"'),
+        ('stop_displacement = "4 mm"', 'stop_displacement = "4 mm"\nstop_after_rupture = "-1 mm"',
+         "walls.1.stop_after_rupture", ">= 0"),
         ('material = "steel"\n[[walls]]', 'material = "steel"\nrole = "loading"\nstop_displacement = 0.001\n'
                                           'velocity = [0, 0, 1]\n[[walls]]', "walls.1.role", "at most one"),
         ('disk_radius = "0.78 mm"', 'disk_radius = "0.78 mm"\ndisk_radius_scale = 1.0', "bond",

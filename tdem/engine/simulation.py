@@ -168,6 +168,10 @@ class Simulation:
     def finished(self) -> bool:
         return self.steps >= self._end_step
 
+    def end_now(self) -> None:
+        """End the run at the current step (the host decided it has seen enough, e.g. the rupture)."""
+        self._end_step = min(self._end_step, self.steps)
+
     def advanced(self, n: int):
         """Account for n steps the engine has just done: the clock, and the end of settling when reached."""
         self.steps += n

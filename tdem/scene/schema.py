@@ -388,6 +388,10 @@ class Wall:
                                  "whose stop ends the run", None)
     stop_displacement_m: Optional[float] = quantity("m", POSITIVE, "loading wall only: the travel that ends the "
                                                     "run", None, key="stop_displacement")
+    stop_after_rupture_m: Optional[float] = quantity(
+        "m", NON_NEGATIVE, "loading wall only: end the run early, once the curve has ruptured (output."
+        "rupture_drop_fraction) and the platen has travelled this far past the rupture peak; none: the whole "
+        "stop_displacement", None, key="stop_after_rupture")
 
 
 @dataclass(frozen=True)

@@ -163,6 +163,10 @@ def build_walls(raw_walls, ctx: Context) -> Tuple[Wall, ...]:
         elif "stop_displacement_m" in fields:
             raise ctx.fail(join(path, "stop_displacement"), 'only a wall with role = "loading" stops the run; '
                                                              'add role = "loading" or remove stop_displacement')
+        elif "stop_after_rupture_m" in fields:
+            raise ctx.fail(join(path, "stop_after_rupture"), 'only a wall with role = "loading" has a curve that '
+                                                              'ruptures; add role = "loading" or remove '
+                                                              'stop_after_rupture')
         walls.append(Wall(**fields))
     loading = [k for k, w in enumerate(walls) if w.role == "loading"]
     if len(loading) > 1:
