@@ -285,9 +285,9 @@ class Recorder:
         wall = scene.walls[self.loading] if self.loading is not None else None
         self.stop_after_rupture_mm = (None if wall is None or wall.stop_after_rupture_m is None
                                       else 1e3 * wall.stop_after_rupture_m)
-        self.rupture_seen_mm = None         # displacement of the rupture peak, once the curve has ruptured
         self.stopped_after_rupture = False
         self.peak_force_N = 0.0             # the largest force so far (cheap test before the rupture rule)
+        self.has_fallen = False             # the force has once fallen drop_fraction below its peak
 
     def _marks(self, n: int) -> list:
         if n <= 0:
@@ -342,29 +342,32 @@ class Recorder:
                                                        sim.bonds() if sim.n_bonds else None, walls_from_sim(sim)))
 
     def _stop_if_ruptured(self) -> None:
-        """End the run once the curve has ruptured and the platen is stop_after_rupture past the peak.
+        """End the run once the curve so far has a rupture that the summary will report, the
+        platen is stop_after_rupture past its peak, and the force has not climbed back above it.
 
-        The rupture is found by the rule the summary uses, on the curve so far; the rows
-        recorded up to the stop are those of the whole stroke (the run is deterministic), so
-        a rupture found here is the one the whole stroke would report unless a later, higher
-        peak raised the 20 % floor (find_rupture) past an earlier one.
+        The rupture is the summary's own rule on exactly the rows recorded so far, which are
+        the rows the summary will read, so the run reports that rupture. The rows up to the
+        stop are those of the whole stroke (the run is deterministic); the whole stroke would
+        report another rupture only if its force later rose past 1 / min_force_fraction (5x)
+        this peak. A fall the force climbs back over within the margin (a first-touch chatter
+        peak) does not stop the run: the later rise decides, as it does on the whole stroke.
         """
         disp_mm, f = self.curve_rows[-1][1], self.curve_rows[-1][2]
-        if self.rupture_seen_mm is None:
-            drop = self.sim.scene.output.rupture_drop_fraction
-            if f > (1.0 - drop) * self.peak_force_N or disp_mm <= 0.0:   # no fall yet: nothing to look for
-                self.peak_force_N = max(self.peak_force_N, f)
-                return
-            from tdem.measure.curve import find_rupture
+        self.peak_force_N = max(self.peak_force_N, f)
+        drop = self.sim.scene.output.rupture_drop_fraction
+        if disp_mm <= 0.0 or not self.has_fallen and f > (1.0 - drop) * self.peak_force_N:
+            return                           # no fall yet: nothing to look for
+        self.has_fallen = True
+        from tdem.measure.curve import find_rupture
 
-            rows = np.array([r[1:3] for r in self.curve_rows if r[1] > 0.0], float)
-            rup = find_rupture(rows[:, 0], rows[:, 1], drop_fraction=drop) if len(rows) >= 3 else None
-            if rup is None:
-                return
-            self.rupture_seen_mm = rup.displacement_mm
-        if disp_mm >= self.rupture_seen_mm + self.stop_after_rupture_mm - 1e-9:
-            self.stopped_after_rupture = True
-            self.sim.end_now()
+        rows = np.array([r[1:3] for r in self.curve_rows if r[1] > 0.0], float)
+        rup = find_rupture(rows[:, 0], rows[:, 1], drop_fraction=drop) if len(rows) >= 3 else None
+        if rup is None or disp_mm < rup.displacement_mm + self.stop_after_rupture_mm - 1e-9:
+            return
+        if rows[:, 1][rows[:, 0] > rup.displacement_mm].max(initial=-np.inf) > rup.force_N:
+            return                           # it recovered: not the fall that ends the test
+        self.stopped_after_rupture = True
+        self.sim.end_now()
 
     def _blowup(self, what: str) -> str:
         sim = self.sim

@@ -79,6 +79,45 @@ def test_stop_after_rupture_ends_the_run_past_the_peak_with_the_whole_strokes_ru
     assert s["end_displacement_mm"] == pytest.approx(d[first], abs=0)
 
 
+def _stopped_where(d, f, past_mm):
+    """Feed a curve to the recorder's stop rule sample by sample; the rows it keeps."""
+    from types import SimpleNamespace
+
+    from tdem.run import Recorder
+
+    ended = []
+    stub = SimpleNamespace(curve_rows=[], peak_force_N=0.0, has_fallen=False, stop_after_rupture_mm=past_mm,
+                           stopped_after_rupture=False,
+                           sim=SimpleNamespace(scene=SimpleNamespace(output=SimpleNamespace(rupture_drop_fraction=0.15)),
+                                               end_now=lambda: ended.append(True)))
+    for di, fi in zip(d, f):
+        stub.curve_rows.append((0.0, di, fi, 0, 0.0))
+        Recorder._stop_if_ruptured(stub)
+        if ended:
+            break
+    return np.array([r[1] for r in stub.curve_rows]), np.array([r[2] for r in stub.curve_rows])
+
+
+def test_stop_after_rupture_ignores_a_first_touch_chatter_peak():
+    from tdem.measure.curve import find_rupture
+
+    # the coarse path run that stopped at 0.63 mm: at first touch the force fell 15 % (0.42 ->
+    # 0.35 N), then rose to the real peak at 3 mm (30 N) and fell by half
+    d = np.arange(0.0, 6.0, 0.05)
+    f = np.where(d <= 3.0, 10.0 * d, 30.0 - 40.0 * (d - 3.0).clip(0, 0.4))
+    f[2:4] = [0.42, 0.35]
+    whole = find_rupture(d[d > 0], f[d > 0])
+    assert whole.displacement_mm == pytest.approx(3.0)
+    kept_d, kept_f = _stopped_where(d, f, past_mm=0.5)
+    assert kept_d[-1] == pytest.approx(3.5)          # the first sample 0.5 mm past the real peak
+    cut = find_rupture(kept_d[kept_d > 0], kept_f[kept_d > 0])
+    assert (cut.force_N, cut.displacement_mm) == (whole.force_N, whole.displacement_mm)
+    # a fall the force climbs back over is not the end: no stop before the stroke ends
+    rising = np.where(d <= 3.0, 10.0 * d, 30.0 - 40.0 * (d - 3.0).clip(0, 0.2) + 100.0 * (d - 3.25).clip(0))
+    kept_d, _ = _stopped_where(d, rising, past_mm=0.5)
+    assert kept_d[-1] == d[-1]
+
+
 def test_mini_specimen_is_at_rest_when_the_platen_arrives(mini_run):
     out, s = mini_run
     curve = np.genfromtxt(out / "curve.csv", delimiter=",", names=True)
