@@ -22,12 +22,18 @@ def _stalk(**kw):
     (dict(small=PithMode(0.45e-3, 0.05e-3, 0.9, count=10)), "pith.large.count", "both pith modes"),
     (dict(release_to_rest=True), "pith.release_to_rest", "compressed"),
     (dict(into_cortex=True), "pith.into_cortex", "compressed"),
-    (dict(packing="compressed", axes_m=(15e-3, 12e-3)), "pith.packing", "circular"),
+    (dict(packing="compressed", release_to_rest=True, axes_m=(15e-3, 12e-3)), "pith.release_to_rest",
+     "round section"),
 ])
 def test_stalk_problem_names_the_key_and_the_fix(change, key, words):
     found = _stalk(**change).problem()
     assert found is not None and found[0] == key and words in found[1]
     assert _stalk().problem() is None
+
+
+def test_a_compressed_pith_may_have_an_elliptical_section():
+    # the loop's elliptical_section candidate needs it on the shipped (compressed) scenes
+    assert _stalk(packing="compressed", axes_m=(15e-3, 12e-3)).problem() is None
 
 
 def test_loader_now_refuses_what_only_the_builder_refused(tmp_path):

@@ -390,6 +390,31 @@ def test_compressed_pith_fills_between_the_cortex_spheres_and_stays_inside(compr
     assert np.count_nonzero(gap.min(axis=1) < 0.01 * r3) > 20
 
 
+def test_compressed_pith_in_an_elliptical_section_stays_inside_and_balances():
+    # the loop's elliptical_section candidate simulates the scene's own (compressed) pith at
+    # another aspect: the soft wall follows the ellipse's inward normal
+    a, b = 16.27e-3 / 2, 13.83e-3 / 2          # equal area with the 15 mm stalk, aspect 0.85
+    p = build_stalk(compressed_body(axes_m=(2 * a, 2 * b)), seed=3, cache_dir=None)
+    pith = p.region == 2
+    r, r3 = p.radius[pith], THICK / 2
+    # independent depth: dense sampling of the stalk ellipse; each sphere stays inside the
+    # cortex centre line (depth r3 from the surface) up to a contact overlap
+    depth = _ellipse_depth(p.position[pith, :2], a, b)
+    inside = (p.position[pith, 0] / a) ** 2 + (p.position[pith, 1] / b) ** 2 < 1
+    assert np.all(inside)
+    assert np.all(depth - r >= r3 - 1e-3 * r - 1e-9)
+    # it fills the whole section, the flat sides and the ends of the long axis: as in the round
+    # stalk, spheres there reach past the inner face of the cortex (depth 2 r3)
+    past = depth - r < 2 * r3 - 0.1 * r3
+    x, y = p.position[pith, 0], p.position[pith, 1]
+    assert np.any(past & (np.abs(y) > np.abs(x)))
+    assert np.any(past & (np.abs(x) > 2 * np.abs(y)))
+    assert p.info["pack_force_imbalance"] <= 0.01
+    section = math.pi * a * b
+    rate = sphere_volume(r).sum() / (section * LENGTH)
+    assert rate == pytest.approx(0.33, abs=0.004)
+
+
 def test_compressed_pith_is_balanced_with_small_overlaps(compressed):
     p = compressed
     d = cdist(p.position, p.position)

@@ -107,11 +107,13 @@ def _ellipse_overrides(geo: SceneGeometry):
         gap = geo.loading_wall_point_mm[2] - (geo.bottom_z_mm + geo.diameter_mm)
         cx, cy, _ = geo.center_mm
         wx, wy, _ = geo.loading_wall_point_mm
-        cz = geo.bottom_z_mm + 0.5 * two_b
+        # 1e-9 mm of clearance: written out and read back in metres, a section resting exactly
+        # on the platen can round to a hair inside it, which the scene loader refuses
+        cz = geo.bottom_z_mm + 0.5 * two_b + 1e-9
         wz = geo.bottom_z_mm + two_b + gap
-        return [f'bodies.0.axes=["{two_a:.6g} mm", "{two_b:.6g} mm"]',
-                f'bodies.0.center=["{cx:.6g} mm", "{cy:.6g} mm", "{cz:.6g} mm"]',
-                f'walls.{geo.loading_wall}.point=["{wx:.6g} mm", "{wy:.6g} mm", "{wz:.6g} mm"]']
+        return [f'bodies.0.axes=["{two_a:.17g} mm", "{two_b:.17g} mm"]',
+                f'bodies.0.center=["{cx:.17g} mm", "{cy:.17g} mm", "{cz:.17g} mm"]',
+                f'walls.{geo.loading_wall}.point=["{wx:.17g} mm", "{wy:.17g} mm", "{wz:.17g} mm"]']
     return make
 
 

@@ -310,9 +310,9 @@ class StalkBody:
         if self.release_to_rest and self.packing != "compressed":
             return "pith.release_to_rest", ("only a compressed pith is pre-loaded and needs releasing; set "
                                             "packing = \"compressed\" too, or remove release_to_rest")
-        if self.packing == "compressed" and self.axes_m is not None and self.axes_m[0] != self.axes_m[1]:
-            return "pith.packing", ("the compressed pith is built for circular sections only; give diameter "
-                                    "instead of axes, or use packing = \"overlap_free\"")
+        if self.release_to_rest and self.axes_m is not None and self.axes_m[0] != self.axes_m[1]:
+            return "pith.release_to_rest", ("the released stalk is scaled back to a circle: it needs a round "
+                                            "section; give diameter instead of axes, or remove release_to_rest")
         return None
 
 

@@ -518,23 +518,44 @@ def _hertz_forces(b, bt, i, j, x, rs, movable):
 
 
 def _soft_boundary(reg: PithRegion, x: np.ndarray, r: np.ndarray):
-    """Hertz-like push back into a circular region: sqrt(r) e^1.5 for a sphere e past the bound.
+    """Hertz-like push back into the section: sqrt(r) e^1.5 for a sphere e past the bound.
 
     A hard projection would pin the outer spheres with an unbalanced net
     force, so the quench could never call the pith balanced; a soft wall
-    balances them like any contact. Returns (forces, magnitudes of the
-    wall contacts that push).
+    balances them like any contact. On an ellipse the push is along the
+    section's inward normal at the closest boundary point (only the thin
+    shell that can reach the bound needs that point). Returns (forces,
+    magnitudes of the wall contacts that push).
     """
     f = np.zeros_like(x)
     mags = []
-    rho = np.hypot(x[:, 0], x[:, 1])
-    side = rho - (reg.a - reg._need(r))
-    hit = side > 0.0
-    if np.any(hit):
-        m = np.sqrt(r[hit]) * side[hit] ** 1.5
-        f[hit, 0] -= m * x[hit, 0] / rho[hit]
-        f[hit, 1] -= m * x[hit, 1] / rho[hit]
-        mags.append(m)
+    need = reg._need(r)
+    if reg.is_circle:
+        rho = np.hypot(x[:, 0], x[:, 1])
+        side = rho - (reg.a - need)
+        hit = side > 0.0
+        if np.any(hit):
+            m = np.sqrt(r[hit]) * side[hit] ** 1.5
+            f[hit, 0] -= m * x[hit, 0] / rho[hit]
+            f[hit, 1] -= m * x[hit, 1] / rho[hit]
+            mags.append(m)
+    else:
+        # (1 - F) min(a, b) bounds a point's depth from below (see PithRegion.project)
+        ef = np.sqrt((x[:, 0] / reg.a) ** 2 + (x[:, 1] / reg.b) ** 2)
+        shell = np.flatnonzero((1.0 - ef) * min(reg.a, reg.b) < need)
+        if shell.size:
+            depth = reg.depth(x[shell, :2])
+            side = need[shell] - depth
+            hit = side > 0.0
+            if np.any(hit):
+                idx = shell[hit]
+                _, _, t = closest_point_on_ellipse(x[idx, 0], x[idx, 1], reg.a, reg.b)
+                nx, ny = reg.b * np.cos(t), reg.a * np.sin(t)      # outward normal, unnormalised
+                nn = np.hypot(nx, ny)
+                m = np.sqrt(r[idx]) * side[hit] ** 1.5
+                f[idx, 0] -= m * nx / nn
+                f[idx, 1] -= m * ny / nn
+                mags.append(m)
     for excess, sign in ((r - x[:, 2], 1.0), (x[:, 2] - (reg.length - r), -1.0)):
         hit = excess > 0.0
         if np.any(hit):
@@ -614,8 +635,6 @@ def pack_compressed(
     r = np.asarray(radius, dtype=np.float64)
     n = len(r)
     t0 = time.perf_counter()
-    if not region.is_circle:
-        raise ValueError("the compressed pith is built for circular sections only")
     if n == 0:
         return np.zeros((0, 3)), {"iterations": 0, "pack_time_s": 0.0}
     unit = float(np.median(r))
