@@ -50,6 +50,9 @@ def analytic_curve(overrides):
     sc = _num(ov.get("bond.strength_scatter", "0"))
     stop = _num(ov.get("walls.1.stop_displacement", "6 mm"))
     k = 0.6 * kn ** 0.9 * (1 + 0.05 * z[0])
+    if "bodies.0.axes" in ov:   # elliptical section (catalogue override): transverse, loaded axis
+        two_a, two_b = (_num(x.strip(' "')) for x in ov["bodies.0.axes"].strip("[]").split(","))
+        k *= (two_b / two_a) ** -1.2      # loaded across the short axis: stiffer (catalogue: +23 % at 0.85)
     d_r = 2.8 * (1 + 0.06 * z[1]) * kn ** -0.3 * (1 - 0.4 * sc)
     u = np.arange(0.0, stop + 1e-9, 0.01)
     s = np.clip(u - 0.02, 0.0, None)                   # 0.02 mm gap to the top platen
@@ -112,9 +115,11 @@ def config(free="bond.normal_stiffness_per_area=3.5e7:6.0e7", **kw):
     kw.setdefault("runner", analytic_runner)       # the stand-in simulator, injected
     kw.setdefault("cache_dir", _cache_folder())
     kw.setdefault("workers", 1)
-    return lp.LoopConfig(SCENE, [lp.parse_free(free)], candidates=CANDIDATES, levels=LEVELS,
-                         seeds=(1, 2, 3, 4, 5, 6), level_seeds=2, holdout=1, base_overrides=(STOP,),
-                         verify_runs=1, **kw)
+    kw.setdefault("levels", LEVELS)                # fewer design levels than the catalogue's: faster
+    kw.setdefault("seeds", (1, 2, 3, 4, 5, 6))
+    kw.setdefault("level_seeds", 2)
+    return lp.LoopConfig(SCENE, [lp.parse_free(free)], candidates=CANDIDATES, holdout=1,
+                         base_overrides=(STOP,), verify_runs=1, **kw)
 
 
 def run(specs, **kw):
@@ -194,6 +199,45 @@ def test_planted_cortex_stiffness_is_named():
     # the surrogate is linear between the levels 1 and 4 while the response is quadratic in
     # displacement only: the planted 3 lies inside the interval
     assert lo <= 3.0 <= hi, (p["value"], lo, hi)
+
+
+def test_planted_strength_scatter_leaves_no_second_effect_with_the_catalogues_levels():
+    # docs/loop.md's one false second effect (frame compliance after strength scatter, packings
+    # 11-16, draw 100): with one design level (0.6) the surrogate is linear in the scatter, the
+    # rupture's shift with it is not, and the leftover of that misfit passed for a second effect.
+    # The catalogue's levels (0.3, 0.6) bend the surrogate: the residual is within its null
+    rep = run(specimens(planted=["bond.strength_scatter=0.3"], rng_seed=100),
+              levels={"bond.cortex_stiffness_factor": (4.0,)}).report
+    assert rep["effect"] == "strength_scatter"
+    assert rep["second_effect"] is None, rep["leftover"]
+    lo, hi = rep["parameters"]["bond.strength_scatter"]["bootstrap"]["interval"]
+    assert lo <= 0.3 <= hi, (lo, hi)
+
+
+def test_a_second_effect_the_held_out_specimens_do_not_prefer_is_not_added(monkeypatch):
+    from tdem.loop import gate
+
+    class Judge:   # the held-out test says no
+        def prefers_second(self, pair, pair_fit, single, single_fit):
+            return False, 12.0, 10.0
+
+    class Fit:
+        def __init__(self, chi2):
+            self.chi2, self.values, self.sd = chi2, {"a": 1.0}, {}
+
+    class Cand:
+        name, params = "frame_compliance", ()
+
+    cfg = lp.LoopConfig(SCENE, [], alpha=0.05)
+    gains_null = np.zeros((20, 1))                 # the null threshold is 0: a gain of 5 passes it
+    leftover = {}
+    fits = iter([Fit(5.0)])
+    monkeypatch.setattr(gate, "fit_model", lambda model, obj: next(fits))
+    second = gate._second_effect(cfg, None, ("single", Fit(10.0)), ["pair"], [Cand()], gains_null,
+                                 Judge(), leftover)
+    assert second is None
+    assert leftover["verdict"] == gate.NOT_EXPLAINED
+    assert "held-out specimens do not prefer it" in leftover["second_rejected"]
 
 
 def test_uncatalogued_gain_is_not_attributed_to_a_catalogue_effect_silently():
@@ -329,6 +373,53 @@ def test_measured_diameters_are_used_not_fitted(tmp_path):
     with pytest.raises(lp.DataError, match="no measured geometry for specimen.*s16"):
         m.apply_geometry(specs + [syn.Specimen("s16", "", np.arange(3.0), np.arange(3.0))],
                          {"s11": {"diameter_mm": 15.0}})
+
+
+def test_measured_section_axes_are_used_not_fitted(tmp_path):
+    from tdem.loop import catalogue as cat
+    from tdem.measure import measured as m
+
+    # equal-area sections loaded across their short axis (aspect 0.88-0.94): stiffer than the
+    # model's round stalk. The stand-in's curve at each aspect comes from the catalogue's own
+    # ellipse overrides, so the specimens are what the model would simulate at that section
+    aspects = [0.9, 0.93, 0.88, 0.91, 0.94, 0.9]
+    _, geo_scene = lp.loading_stop_mm(SCENE, [STOP])
+    ellipse = cat.build_catalogue(geo_scene, 3.0, 1.5)["elliptical_section"]
+
+    def made(section):
+        rng = np.random.default_rng(4)      # the same noise for every section
+        out = []
+        for s, r in zip(range(11, 17), aspects):
+            d, f = analytic_curve([STOP, f"simulation.seed={s}", *section(r)])
+            out.append(syn.make_specimen(f"s{s}", d, f, rng, 15.0, noise_sd_N=0.01))
+        return out
+
+    specs = made(lambda r: ellipse.scene_overrides({"section_aspect": r}))
+    geo = tmp_path / "geometry.csv"
+    geo.write_text("specimen,diameter (mm),axis_a (mm),axis_b (mm)\n" + "".join(
+        f"s{s},15.0,{15.0 * np.sqrt(r):.6f},{15.0 / np.sqrt(r):.6f}\n" for s, r in zip(range(11, 17), aspects)))
+    with_axes = m.apply_geometry(specs, m.read_geometry(geo))
+    rep = run(with_axes).report
+    assert rep["measured_section_aspects"]["s13"] == pytest.approx(0.88, rel=1e-6)
+    assert rep["measured_diameters_mm"]["s13"] == pytest.approx(15.0, rel=1e-6)   # equal-area
+    assert "elliptical_section" not in {c["name"] for c in rep["candidates"]}
+    assert rep["effect"] is None
+    assert "section aspects (loaded / transverse axis) s11 0.9" in rp.markdown(rep)
+    key = "bond.normal_stiffness_per_area"
+    k_axes = rep["base"]["parameters"][key]["value"]
+    # the reference: the same packings and noise with round sections, diameters given
+    diameters = {f"s{s}": {"diameter_mm": 15.0} for s in range(11, 17)}
+    k_round = run(m.apply_geometry(made(lambda r: []), diameters)).report["base"]["parameters"][key]["value"]
+    # the elliptical curves with only their (equal-area) diameters: the stiffer sections pull
+    # the base stiffness up, since nothing else in the model makes the curve stiffer
+    k_diam = run(m.apply_geometry(specs, diameters)).report["base"]["parameters"][key]["value"]
+    # with the axes the fit finds the round stalks' stiffness, up to the surrogate's linear
+    # interpolation between aspects 0.85 and 1 of a response that goes as aspect^-1.2 (~1 %)
+    assert abs(k_axes / k_round - 1) < 0.02, (k_axes, k_round)
+    assert k_diam / k_round - 1 > 0.06, (k_diam, k_round)
+    with pytest.raises(lp.DataError, match="section aspect.*outside"):
+        far = {f"s{s}": {"diameter_mm": 15.0, "axes_mm": [15.0 * 1.3, 15.0]} for s in range(11, 17)}
+        run(m.apply_geometry(specs, far))
 
 
 # --------------------------------------------------------------------------- the scene's rupture rule

@@ -2,7 +2,8 @@
 
 Usage (from the repository root):
 
-    python docs/loop_cases/analytic_cases.py [--null N] [--coverage N] [--replicates B]
+    python docs/loop_cases/analytic_cases.py [--null N] [--coverage N] [--replicates B] [--only LABEL]
+        [--model-seeds N] [--vary-model-seeds] [--test-levels]
 
 For each case: what was planted, what the loop named, the fitted size with its 95 %
 basic-bootstrap interval, and (``--coverage N``) over N datasets (new packings, diameters
@@ -27,7 +28,6 @@ import test_loop_analytic as t  # noqa: E402
 from tdem.loop import effects as fx  # noqa: E402
 from tdem.loop import loop as lp  # noqa: E402
 
-lp.SimCache = t.FakeCache
 
 CASES = [
     ("nothing", dict(), None, None),
@@ -51,8 +51,19 @@ def dataset(k, kw):
     return t.specimens(seeds=seeds, rng_seed=100 + k, **kw)
 
 
-def run(specs, B):
-    return lp.run_loop(t.config(null_replicates=B), specs, log=lambda *a: None).report
+OPTIONS = {"levels": {}, "seeds": (1, 2, 3, 4, 5, 6), "vary_model_seeds": False}
+
+
+def run(specs, B, k=0):
+    # the catalogue's own design levels unless --test-levels (the tests use fewer, for speed: a
+    # single level makes the surrogate linear in the strength scatter, and what it cannot bend
+    # into a second effect). --vary-model-seeds: dataset k's model has centre seeds of its own,
+    # so the datasets are independent repeats of the whole experiment, model included
+    seeds = OPTIONS["seeds"]
+    if OPTIONS["vary_model_seeds"]:
+        seeds = tuple(s + 1000 + 20 * k for s in seeds)
+    cfg = t.config(null_replicates=B, levels=OPTIONS["levels"], seeds=seeds)
+    return lp.run_loop(cfg, specs, log=lambda *a: None).report
 
 
 def describe(rep):
@@ -72,26 +83,38 @@ def main():
     ap.add_argument("--null", type=int, default=20)
     ap.add_argument("--coverage", type=int, default=10)
     ap.add_argument("--replicates", type=int, default=100)
+    ap.add_argument("--only", help="run only the case whose label starts with this (e.g. nothing)")
+    ap.add_argument("--model-seeds", type=int, default=6, help="centre packing seeds of the model (default 6)")
+    ap.add_argument("--vary-model-seeds", action="store_true",
+                    help="give each dataset's model its own centre seeds (independent repeats)")
+    ap.add_argument("--test-levels", action="store_true",
+                    help="the tests' fewer design levels instead of the catalogue's")
     a = ap.parse_args()
+    OPTIONS.update(levels=t.LEVELS if a.test_levels else {}, seeds=tuple(range(1, a.model_seeds + 1)),
+                   vary_model_seeds=a.vary_model_seeds)
     t0 = time.perf_counter()
     print("| planted | named (dataset 0) | size, 95 % interval (dataset 0) | named right / covered over datasets |")
     print("| --- | --- | --- | --- |")
     for label, kw, truth_name, truth in CASES:
+        if a.only and not label.startswith(a.only):
+            continue
         n = a.null if truth_name is None and label == "nothing" else (a.coverage if truth else 1)
-        named, covered, first = 0, 0, None
+        named, covered, first, false = 0, 0, None, []
         for k in range(n):
-            rep = run(dataset(k, kw), a.replicates)
+            rep = run(dataset(k, kw), a.replicates, k)
             if first is None:
                 first = describe(rep)
             if truth_name is None and label == "nothing":
                 named += rep["effect"] is None
+                if rep["effect"] is not None:
+                    false.append(f"{rep['effect']} (dataset {k})")
             elif truth:
                 if rep["effect"] == truth_name:
                     named += 1
                     lo, hi = rep["parameters"][truth[0]]["bootstrap"]["interval"]
                     covered += lo <= truth[1] <= hi
         if label == "nothing":
-            tally = f"nothing added in {named} of {n}"
+            tally = f"nothing added in {named} of {n}" + (f"; added: {', '.join(false)}" if false else "")
         elif truth:
             tally = f"{named} of {n} named, {covered} of {named} intervals cover {truth[1]:g}"
         else:

@@ -138,7 +138,8 @@ class CandidateJudge:
         self.use_cv = cfg.cross_validate and len(self.every) >= 3
         self.cv_base: Optional[float] = None
 
-    def _cv(self, model: Model) -> float:
+    def cv(self, model: Model) -> float:
+        """The leave-one-out chi2 of ``model`` over every specimen."""
         return cv_chi2(model, self.data, self.surrogate, self.cfg.n_bins, self.every, self.base.centre_runs)
 
     def _holdout(self, model: Model, fit: Fit, passes: bool):
@@ -150,9 +151,18 @@ class CandidateJudge:
         cv = None
         if passes:   # only where the other tests pass: each costs n fits
             if self.cv_base is None:
-                self.cv_base = self._cv(self.base.model)
-            cv = self._cv(model)
+                self.cv_base = self.cv(self.base.model)
+            cv = self.cv(model)
         return cv is not None and cv < self.cv_base, "cross-validated chi2 not lower", cv
+
+    def prefers_second(self, pair: Model, pair_fit: Fit, single: Model, single_fit: Fit):
+        """Whether the held-out specimens prefer winner + second over the winner alone: the
+        same held-out test the first effect passed. Returns (ok, chi2 of the pair, of the single)."""
+        if not self.use_cv:
+            ok = pair_fit.holdout_chi2 is None or pair_fit.holdout_chi2 < single_fit.holdout_chi2
+            return ok, pair_fit.holdout_chi2, single_fit.holdout_chi2
+        cv_pair, cv_single = self.cv(pair), self.cv(single)
+        return cv_pair < cv_single, cv_pair, cv_single
 
     def score(self, c: cat.Candidate, model: Model, fit: Fit, log) -> dict:
         """The candidate's row of the report: its fit, its tests and the verdict."""
@@ -243,9 +253,9 @@ class Leftovers:
 
 def leftovers(cfg, bs: "BaseStage", null: NullGate, winner: Optional[cat.Candidate],
               models: Mapping[str, Model], fits: Mapping[str, Fit], des: "Design", trigger_N,
-              rng: np.random.Generator, log) -> Leftovers:
+              judge: CandidateJudge, rng: np.random.Generator, log) -> Leftovers:
     """Honest leftovers: is the residual of the improved model still structured against its
-    own null? If so, try a second catalogue effect under the same gate."""
+    own null? If so, try a second catalogue effect under the tests the first one passed."""
     if winner is None:
         return Leftovers(base_leftover(bs.fit.chi2, null.p_structured, cfg.alpha))
     final, obj = fits[winner.name], bs.objective
@@ -257,29 +267,40 @@ def leftovers(cfg, bs: "BaseStage", null: NullGate, winner: Optional[cat.Candida
     leftover = {"chi2": final.chi2, "null_p_value": p_left, "structured": bool(p_left < cfg.alpha)}
     second = None
     if leftover["structured"] and rest:
-        second = _second_effect(cfg, obj, final, alt, rest, gains_w, leftover)
+        second = _second_effect(cfg, obj, (models[winner.name], final), alt, rest, gains_w, judge, leftover)
     else:
         leftover["verdict"] = WITHIN_NULL if not leftover["structured"] else NOT_EXPLAINED
     log(f"residual after {winner.name}: null p = {p_left:.3g}; {leftover['verdict']}")
     return Leftovers(leftover, second, intervals)
 
 
-def _second_effect(cfg, obj: Objective, final: Fit, alt: Sequence[Model], rest: Sequence[cat.Candidate],
-                   gains_w: np.ndarray, leftover: dict) -> Optional[dict]:
-    """The best second effect beside the winner, if it passes the winner's null gate and AIC;
-    ``leftover`` gets the try and the verdict."""
+def _second_effect(cfg, obj: Objective, single: Tuple[Model, Fit], alt: Sequence[Model],
+                   rest: Sequence[cat.Candidate], gains_w: np.ndarray, judge: CandidateJudge,
+                   leftover: dict) -> Optional[dict]:
+    """The best second effect beside the winner, if it passes the tests the winner passed:
+    the winner's null gate, AIC, and the held-out specimens (cross-validated where the first
+    was). ``leftover`` gets the try and the verdict."""
+    model, final = single
     thr2 = float(np.quantile(gains_w.max(axis=1), 1.0 - cfg.alpha))
     tries = []
     for m2, c in zip(alt, rest):
         f2 = fit_model(m2, obj)
-        tries.append((final.chi2 - f2.chi2, c, f2))
-    g2, c2, f2 = max(tries, key=lambda t: t[0])
+        tries.append((final.chi2 - f2.chi2, c, f2, m2))
+    g2, c2, f2, m2 = max(tries, key=lambda t: t[0])
     leftover.update({"second_threshold": thr2, "best_second": c2.name, "best_second_gain": g2})
-    if g2 > thr2 and f2.chi2 + 2 * len(f2.values) < final.chi2 + 2 * len(final.values):
-        leftover["verdict"] = f"second effect {c2.name} explains part of the residual"
-        return {"name": c2.name,
-                "parameters": {q.name: {"value": f2.values[q.name], "sd": f2.sd.get(q.name),
-                                        "unit": q.unit} for q in c2.params},
-                "chi2": f2.chi2, "delta_chi2": g2}
     leftover["verdict"] = NOT_EXPLAINED
-    return None
+    if not (g2 > thr2 and f2.chi2 + 2 * len(f2.values) < final.chi2 + 2 * len(final.values)):
+        return None
+    ok, held_pair, held_single = judge.prefers_second(m2, f2, model, final)
+    leftover.update({"second_held_out_chi2": held_pair, "single_held_out_chi2": held_single})
+    if not ok:
+        # the null gate cannot see an error the fit set shares; the held-out specimens can
+        leftover["second_rejected"] = (f"{c2.name} passes the null gate and AIC but the held-out specimens "
+                                       f"do not prefer it (chi2 {held_pair:.2f} against {held_single:.2f} "
+                                       "with the first effect alone)")
+        return None
+    leftover["verdict"] = f"second effect {c2.name} explains part of the residual"
+    return {"name": c2.name,
+            "parameters": {q.name: {"value": f2.values[q.name], "sd": f2.sd.get(q.name),
+                                    "unit": q.unit} for q in c2.params},
+            "chi2": f2.chi2, "delta_chi2": g2, "held_out_chi2": held_pair}

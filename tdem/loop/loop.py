@@ -92,6 +92,7 @@ class LoopResult:
     objective: Optional[Objective] = None
     trigger_N: Optional[float] = None
     rupture_drop_fraction: float = RUPTURE_DROP_FRACTION   # the scene's, for measured and model curves
+    geometry_overrides: List[str] = field(default_factory=list)   # the measured section, for the simulated check
 
 
 def loop_scene(scene_path, base_overrides) -> Tuple[float, cat.SceneGeometry, float]:
@@ -172,13 +173,27 @@ class Design:
     surrogate: CurveSurrogate
     sim_seconds: float
     n_runs: int
+    geometry_overrides: List[str] = field(default_factory=list)   # the measured mean section, simulated
+
+
+ASPECT = "section_aspect"          # elliptical_section's parameter: loaded axis / transverse axis
 
 
 def simulate_design(cfg: LoopConfig, geo, grid, rupture_displacement_mm: float, rupture_force_N: float,
-                    log) -> Design:
-    """Pick the candidates, run (or load) the surrogate's design simulations and build the surrogate."""
+                    log, aspects: Optional[Sequence[float]] = None) -> Design:
+    """Pick the candidates, run (or load) the surrogate's design simulations and build the surrogate.
+
+    With measured section aspects the elliptical section is simulated whether or not it is a
+    candidate, and enters the model as a known quantity (:func:`_with_measured_aspects`)."""
     cands = select_candidates(cfg, geo, rupture_displacement_mm, rupture_force_N)
-    base, rows, sets = design(cfg, cands)
+    simulated = list(cands)
+    geometry = []
+    if aspects is not None:
+        cands = [c for c in cands if c.name != "elliptical_section"]
+        section = cat.build_catalogue(geo, rupture_displacement_mm, rupture_force_N)["elliptical_section"]
+        simulated = cands + [section]
+        geometry = section.scene_overrides({ASPECT: float(np.mean(aspects))})
+    base, rows, sets = design(cfg, simulated)
     cache = SimCache(cfg.cache_dir or default_cache_dir(), workers=cfg.workers, log=log, runner=cfg.runner)
     log(f"surrogate: {len(sets)} design runs ({len(cfg.seeds)} seeds at the centre)")
     t_sim = time.perf_counter()
@@ -186,7 +201,31 @@ def simulate_design(cfg: LoopConfig, geo, grid, rupture_displacement_mm: float, 
     sim_seconds = time.perf_counter() - t_sim
     sur = build_surrogate(grid, [(s.displacement_mm, s.force_N) for s in sims], len(cfg.seeds), rows,
                           cfg.level_seeds)
-    return Design(cands, base, cache, sur, sim_seconds, len(sets))
+    if aspects is not None:
+        sur = _with_measured_aspects(sur, aspects, log)
+    return Design(cands, base, cache, sur, sim_seconds, len(sets), geometry)
+
+
+def _with_measured_aspects(sur: CurveSurrogate, aspects: Sequence[float], log) -> CurveSurrogate:
+    """The surrogate of the measured specimens' sections: used, not fitted.
+
+    The surrogate is additive, so the fit set's mean curve at the specimens' own aspects is
+    the centre plus the mean of the aspect's responses at each specimen's aspect; that mean
+    goes into every centre run, and the aspect leaves the free parameters."""
+    resp = sur.responses[ASPECT]
+    lo, hi = float(resp.values[0]), float(resp.values[-1])
+    outside = [r for r in aspects if not lo - 1e-9 <= r <= hi + 1e-9]
+    if outside:
+        raise DataError(f"measured section aspect(s) {', '.join(f'{r:.3g}' for r in outside)} (loaded axis / "
+                        f"transverse axis) lie outside the elliptical section's simulated {lo:g}-{hi:g}; the "
+                        "loop does not extrapolate: check the axes' order (loaded axis first) or model the "
+                        "section in the scene")
+    offset = np.mean([resp.delta(r) for r in aspects], axis=0)
+    log(f"measured section aspects used, not fitted: mean {np.mean(aspects):.4g} "
+        f"(range {min(aspects):.4g}-{max(aspects):.4g}); their mean response moves the model's force by "
+        f"up to {np.abs(offset).max():.3g} N")
+    return CurveSurrogate(sur.grid_mm, sur.centre_runs + offset[None, :],
+                          {k: v for k, v in sur.responses.items() if k != ASPECT})
 
 
 # --------------------------------------------------------------------------- measured curves
@@ -243,6 +282,7 @@ class MeasuredSet:
     trigger_N: float                    # the first-contact force of data and model alike
     contact_zero_mm: List[float]        # where first contact lay on each curve as read
     diameters_mm: Optional[List[float]]     # measured diameters (curves scaled to the model's), or None
+    aspects: Optional[List[float]]          # measured section aspects (loaded / transverse axis), or None
     fit_idx: List[int]
     hold_idx: List[int]
 
@@ -266,24 +306,40 @@ def _check_specimens(cfg: LoopConfig, specimens) -> None:
                         f"specimens for fitting")
 
 
-def _to_model_diameter(specimens, curves, geo, log):
-    """Measured diameters are used, not fitted: each curve goes to the model's diameter by
+def _every_or_none(names, given, key: str, what: str) -> bool:
+    have = [key in g for g in given]
+    if any(have) and not all(have):
+        missing = [nm for nm, h in zip(names, have) if not h]
+        raise DataError(f"measured {what} given for some specimens but not for {', '.join(missing)}; "
+                        f"give every specimen's {what} or none")
+    return all(have)
+
+
+def _to_model_geometry(specimens, curves, geo, log):
+    """Measured geometry is used, not fitted. Each curve goes to the model's diameter by
     geometric similarity (displacement and force x D_model / D, equal length), and the
-    diameter_scaling candidate is not tried. Returns the curves and the diameters (or None)."""
+    diameter_scaling candidate is not tried. With the axes of an elliptical section (loaded
+    axis first) D is the equal-area diameter sqrt(a b), as the catalogue's elliptical section
+    keeps the area, and the aspect a / b is returned for the model. Returns the curves, the
+    diameters used (or None) and the aspects (or None)."""
     names = [s.name for s in specimens]
     given = [getattr(s, "geometry", None) or {} for s in specimens]
-    measured_diameter = all("diameter_mm" in g for g in given)
-    if any("diameter_mm" in g for g in given) and not measured_diameter:
-        missing = [nm for nm, g in zip(names, given) if "diameter_mm" not in g]
-        raise DataError(f"measured diameters given for some specimens but not for "
-                        f"{', '.join(missing)}; give every specimen's diameter or none")
-    if not measured_diameter:
-        return curves, None
-    ratio = [geo.diameter_mm / g["diameter_mm"] for g in given]
-    log("measured diameters used: " + ", ".join(f"{nm} {g['diameter_mm']:.4g} mm"
-                                                for nm, g in zip(names, given))
-        + f"; curves scaled to the model's {geo.diameter_mm:.4g} mm")
-    return [(d * r, f * r) for (d, f), r in zip(curves, ratio)], [g["diameter_mm"] for g in given]
+    with_axes = _every_or_none(names, given, "axes_mm", "section axes")
+    if not (_every_or_none(names, given, "diameter_mm", "diameters") or with_axes):
+        return curves, None, None
+    if with_axes:
+        diam = [math.sqrt(g["axes_mm"][0] * g["axes_mm"][1]) for g in given]
+        aspects = [g["axes_mm"][0] / g["axes_mm"][1] for g in given]
+        log("measured section axes used: " + ", ".join(
+            f"{nm} {g['axes_mm'][0]:.4g} x {g['axes_mm'][1]:.4g} mm (equal-area {d:.4g} mm, aspect {r:.4g})"
+            for nm, g, d, r in zip(names, given, diam, aspects))
+            + f"; curves scaled to the model's {geo.diameter_mm:.4g} mm")
+    else:
+        diam, aspects = [g["diameter_mm"] for g in given], None
+        log("measured diameters used: " + ", ".join(f"{nm} {d:.4g} mm" for nm, d in zip(names, diam))
+            + f"; curves scaled to the model's {geo.diameter_mm:.4g} mm")
+    ratio = [geo.diameter_mm / d for d in diam]
+    return [(d * r, f * r) for (d, f), r in zip(curves, ratio)], diam, aspects
 
 
 def prepare_measured(cfg: LoopConfig, specimens, stop_mm: float, geo, drop: float, log) -> MeasuredSet:
@@ -291,7 +347,7 @@ def prepare_measured(cfg: LoopConfig, specimens, stop_mm: float, geo, drop: floa
     _check_specimens(cfg, specimens)
     names = [s.name for s in specimens]
     curves = [(np.asarray(s.displacement_mm, float), np.asarray(s.force_N, float)) for s in specimens]
-    curves, diameters = _to_model_diameter(specimens, curves, geo, log)
+    curves, diameters, aspects = _to_model_geometry(specimens, curves, geo, log)
     # One zero for model and measurement: every curve, measured or simulated, counts
     # displacement from the same trigger force (2 % of the mean measured peak unless given).
     f_t = cfg.trigger_N if cfg.trigger_N is not None else TRIGGER_FRACTION * float(
@@ -312,7 +368,7 @@ def prepare_measured(cfg: LoopConfig, specimens, stop_mm: float, geo, drop: floa
     grid = np.linspace(d_end / cfg.n_grid, d_end, cfg.n_grid)
     data = CurveSet(names, curves, grid, np.array([cell_means(d, f, grid) for d, f in curves]))
     n = len(specimens)
-    return MeasuredSet(data, meas_sc, f_t, zeros, diameters,
+    return MeasuredSet(data, meas_sc, f_t, zeros, diameters, aspects,
                        list(range(n - cfg.holdout)), list(range(n - cfg.holdout, n)))
 
 
@@ -358,7 +414,9 @@ def run_loop(cfg: LoopConfig, specimens, log=print) -> LoopResult:
     t0 = time.perf_counter()
     stop_mm, geo, drop = loop_scene(cfg.scene_path, cfg.base_overrides)
     meas = prepare_measured(cfg, specimens, stop_mm, geo, drop, log)
-    des = simulate_design(cfg, geo, meas.data.grid_mm, *meas.mean_rupture(), log)
+    # the model is fitted to the fit set's mean curve: the mean response at the fit set's aspects
+    fit_aspects = None if meas.aspects is None else [meas.aspects[i] for i in meas.fit_idx]
+    des = simulate_design(cfg, geo, meas.data.grid_mm, *meas.mean_rupture(), log, aspects=fit_aspects)
     if meas.diameters_mm is not None:
         des.candidates = [c for c in des.candidates if c.name != "diameter_scaling"]
     bs = fit_base(cfg, meas, des, log)
@@ -370,7 +428,7 @@ def run_loop(cfg: LoopConfig, specimens, log=print) -> LoopResult:
     judge = gt.CandidateJudge(cfg, meas.data, des.surrogate, bs, null)
     results = [judge.score(c, models[c.name], fits[c.name], log) for c in des.candidates]
     choice = gt.choose_winner(results, des.candidates, fits, des.base, bs.at_bound, judge.use_cv, log)
-    left = gt.leftovers(cfg, bs, null, choice.winner, models, fits, des, meas.trigger_N, rng, log)
+    left = gt.leftovers(cfg, bs, null, choice.winner, models, fits, des, meas.trigger_N, judge, rng, log)
     report = _curve_report(cfg, meas, des, bs, null, judge.cv_base, results, choice, left, fits, drop)
     final = fits[choice.winner.name] if choice.winner else None
     res = LoopResult(report, meas.data, meas.data.grid_mm, bs.fit, final, choice.winner,
@@ -380,6 +438,7 @@ def run_loop(cfg: LoopConfig, specimens, log=print) -> LoopResult:
     res.objective = bs.objective
     res.trigger_N = meas.trigger_N
     res.rupture_drop_fraction = drop
+    res.geometry_overrides = des.geometry_overrides
     if cfg.verify_runs > 0:
         verify(cfg, res, des.base, des.cache, log)
     report["timing"]["total_wall_s"] = time.perf_counter() - t0
@@ -416,6 +475,7 @@ def _curve_report(cfg: LoopConfig, meas: MeasuredSet, des: Design, bs: BaseStage
         "contact_zero_mm": {nm: float(z) for nm, z in zip(names, meas.contact_zero_mm)},
         "measured_diameters_mm": (dict(zip(names, meas.diameters_mm))
                                   if meas.diameters_mm is not None else None),
+        "measured_section_aspects": (dict(zip(names, meas.aspects)) if meas.aspects is not None else None),
         "null_gate": {"replicates": cfg.null_replicates, "threshold_delta_chi2": null.threshold,
                       "centre_seeds": sur.n_seeds, "fit_specimens": n_fit,
                       "model_mean_error_over_data_mean_error": math.sqrt(n_fit / sur.n_seeds),

@@ -186,7 +186,21 @@ def _md_head(rep: dict) -> List[str]:
             f"{', '.join(rep['specimens']['holdout']) or 'none'}.", "",
             f"Displacement of every curve, measured and simulated, counts from first contact: the "
             f"trigger force {rep['trigger_force_N']:.4g} N ({100 * TRIGGER_FRACTION:g} % of the mean measured peak "
-            f"unless given).", ""]
+            f"unless given).", ""] + _md_geometry(rep)
+
+
+def _md_geometry(rep: dict) -> List[str]:
+    """The measured geometry the loop used (not fitted)."""
+    diam, asp = rep.get("measured_diameters_mm"), rep.get("measured_section_aspects")
+    if not diam:
+        return []
+    line = ("Measured geometry, used and not fitted: curves scaled to the model's diameter from "
+            + ("equal-area diameters " if asp else "diameters ")
+            + ", ".join(f"{k} {v:.4g} mm" for k, v in diam.items()))
+    if asp:
+        line += ("; section aspects (loaded / transverse axis) " + ", ".join(f"{k} {v:.4g}" for k, v in asp.items())
+                 + ", through the elliptical section's design runs")
+    return [line + ".", ""]
 
 
 def _md_result(rep: dict) -> List[str]:
@@ -220,7 +234,8 @@ def _md_leftover(rep: dict) -> List[str]:
         L += [f"Residual {'after the effect' if rep['effect'] else 'of the base model'}: chi2 = "
               f"{lo['chi2']:.2f}, p = {lo['null_p_value']:.3g} against its null: **{lo['verdict']}**."
               + (f" Best second candidate {lo['best_second']} (chi2 gain {lo['best_second_gain']:.2f}, "
-                 f"null threshold {lo['second_threshold']:.2f})." if lo.get("best_second") else ""), ""]
+                 f"null threshold {lo['second_threshold']:.2f})." if lo.get("best_second") else "")
+              + (f" Not added: {lo['second_rejected']}." if lo.get("second_rejected") else ""), ""]
     if rep.get("second_effect"):
         se = rep["second_effect"]
         L += [f"Second effect: **{se['name']}** ("

@@ -39,7 +39,8 @@ def verify(cfg: LoopConfig, res: "LoopResult", base, cache: "SimCache", log) -> 
         todo.append(("improved", res.final_fit, res.winner))
     chi: Dict[str, float] = {}
     for label, fit, win in todo:
-        ov = list(cfg.base_overrides) + scene_overrides_for(base, fit.values, win)
+        # measured sections: simulated at their mean aspect (the fits used each specimen's)
+        ov = list(cfg.base_overrides) + list(res.geometry_overrides) + scene_overrides_for(base, fit.values, win)
         sims = cache.simulate(cfg.scene_path, [ov + [f"simulation.seed={s}"] for s in seeds])
         grids, runs = _as_compared(res, sims, fit, win)
         mean = np.nanmean(np.array(grids), axis=0)

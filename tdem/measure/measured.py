@@ -785,7 +785,8 @@ def summary_from_options(rupture_force: Optional[str] = None,
 def read_geometry(path) -> Dict[str, dict]:
     """Measured specimen geometry from a CSV/TSV: a ``specimen`` column and a ``diameter``
     column with its unit in the name (``diameter (mm)``); optional ``axis_a`` and ``axis_b``
-    columns (the axes of an elliptical section, loaded axis first), recorded in the report.
+    columns (the axes of an elliptical section, loaded axis first): with them tdem loop scales
+    by the equal-area diameter sqrt(a b) and gives the model each specimen's aspect a / b.
     Returns {name: {"diameter_mm": ..., "axes_mm": [...]}}."""
     path = Path(path)
     lines = [ln for ln in _read_lines(path) if ln.strip() and not ln.lstrip().startswith("#")]
