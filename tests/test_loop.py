@@ -149,9 +149,31 @@ def test_ellipse_keeps_area_and_platen_gap():
     c = cat.build_catalogue(geo, 2.0, 1.0)["elliptical_section"]
     ov = c.scene_overrides({"section_aspect": 1.21})
     # 2a = 15 / 1.1, 2b = 15 x 1.1: area pi a b unchanged; top platen 0.02 mm above the new top
-    assert ov[0] == 'bodies.0.axes=["13.6364 mm", "16.5 mm"]'
-    assert ov[1] == 'bodies.0.center=["0 mm", "0 mm", "8.25 mm"]'
-    assert ov[2] == 'walls.1.point=["0 mm", "0 mm", "16.52 mm"]'
+    import re
+
+    def mm(o, key):
+        assert o.startswith(key + "=")
+        return [float(v) for v in re.findall(r'"([-+0-9.eE]+) mm"', o)]
+
+    assert mm(ov[0], "bodies.0.axes") == pytest.approx([15 / 1.1, 16.5], rel=1e-15)
+    # resting on the bottom platen (with a 1e-9 mm clearance against rounding)
+    assert mm(ov[1], "bodies.0.center") == pytest.approx([0.0, 0.0, 8.25], abs=2e-9)
+    assert mm(ov[1], "bodies.0.center")[2] > 8.25
+    assert mm(ov[2], "walls.1.point") == pytest.approx([0.0, 0.0, 16.52], abs=1e-12)
+
+
+@pytest.mark.parametrize("aspect", [0.85, 1.15])
+def test_ellipse_overrides_load_on_the_shipped_scenes(aspect):
+    # written to 6 digits they put the stalk a rounding error inside the bottom platen, and the
+    # compressed pith refused an ellipse: the candidate stopped every default loop
+    from tdem.scene import load_scene
+
+    for scene in ("scenes/orss_mini.toml", "scenes/orss_coarse.toml"):
+        _, geo = lp.loading_stop_mm(scene, [])
+        c = cat.build_catalogue(geo, 2.0, 1.0)["elliptical_section"]
+        body = load_scene(scene, overrides=c.scene_overrides({"section_aspect": aspect})).bodies[0]
+        a2, b2 = body.axes_m
+        assert a2 * b2 == pytest.approx((geo.diameter_mm * 1e-3) ** 2, rel=1e-12)
 
 
 def test_surrogate_interpolates_between_levels_without_extrapolating():
