@@ -95,7 +95,11 @@ def test_median_window_removes_a_single_sample_spike():
 
 
 @settings(max_examples=150, deadline=None)
-@given(st.lists(st.floats(0, 100, allow_nan=False), min_size=3, max_size=60),
+# no subnormal forces: after a simulation in the same process (a pytest-xdist worker that ran one)
+# a subnormal like 5e-324 compares as 0 in find_rupture's scalar arithmetic (the Taichi CPU
+# runtime leaves the FPU's denormals-are-zero mode on; seen in CI, reproduced by running the mini
+# scene first), while the pure-Python brute force sees it. Forces of 1e-308 N are not physics
+@given(st.lists(st.floats(0, 100, allow_nan=False, allow_subnormal=False), min_size=3, max_size=60),
        st.floats(0.05, 0.6), st.floats(0.0, 0.8))
 def test_rupture_matches_brute_force_definition(values, drop, floor):
     f = np.array(values)
