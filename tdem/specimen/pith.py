@@ -217,10 +217,31 @@ class PithRegion:
         xy = np.asarray(xy, dtype=np.float64)
         if self.is_circle:
             return self.a - np.hypot(xy[:, 0], xy[:, 1])
-        qx, qy, _ = closest_point_on_ellipse(xy[:, 0], xy[:, 1], self.a, self.b)
-        d = np.hypot(xy[:, 0] - qx, xy[:, 1] - qy)
-        inside = (xy[:, 0] / self.a) ** 2 + (xy[:, 1] / self.b) ** 2 <= 1.0
-        return np.where(inside, d, -d)
+        return self._ellipse_depth(xy[:, 0], xy[:, 1])[0]
+
+    def _ellipse_depth(self, px: np.ndarray, py: np.ndarray):
+        """(depth, positive inside; closest boundary point qx, qy; its angle t) on the ellipse."""
+        qx, qy, t = closest_point_on_ellipse(px, py, self.a, self.b)
+        d = np.hypot(px - qx, py - qy)
+        inside = (px / self.a) ** 2 + (py / self.b) ** 2 <= 1.0
+        return np.where(inside, d, -d), qx, qy, t
+
+    def boundary_shell(self, x: np.ndarray, need: np.ndarray):
+        """Centres of an ellipse that may lie within ``need`` of its surface, with their exact depth:
+        (indices, depth, closest boundary point qx, qy, its angle t).
+
+        (1 - F) min(a, b) is a lower bound of the depth of a point on the scaled
+        ellipse F (the section holds the disc of radius min(a, b) and is convex),
+        so only a thin shell needs the exact distance.
+        """
+        f = np.sqrt((x[:, 0] / self.a) ** 2 + (x[:, 1] / self.b) ** 2)
+        cand = np.flatnonzero((1.0 - f) * min(self.a, self.b) < need)
+        return (cand, *self._ellipse_depth(x[cand, 0], x[cand, 1]))
+
+    def normal(self, t: np.ndarray):
+        """Outward normal (nx, ny) of the ellipse at angle t, and its length nn."""
+        nx, ny = self.b * np.cos(t), self.a * np.sin(t)
+        return nx, ny, np.hypot(nx, ny)
 
     def project(self, x: np.ndarray, r: np.ndarray) -> np.ndarray:
         """Move centres that stick out back onto the boundary, in place.
@@ -237,26 +258,15 @@ class PithRegion:
                 x[out, 0] *= k
                 x[out, 1] *= k
         else:
-            # (1 - F) b is a lower bound of the depth of a point on the
-            # scaled ellipse F (the section holds the disc of radius b and is
-            # convex), so only a thin shell needs the exact distance
-            f = np.sqrt((x[:, 0] / self.a) ** 2 + (x[:, 1] / self.b) ** 2)
-            cand = np.flatnonzero((1.0 - f) * min(self.a, self.b) < need)
+            cand, depth, qx, qy, t = self.boundary_shell(x, need)
             out = np.zeros(len(x), dtype=bool)
-            if cand.size:
-                px, py = x[cand, 0], x[cand, 1]
-                qx, qy, t = closest_point_on_ellipse(px, py, self.a, self.b)
-                d = np.hypot(px - qx, py - qy)
-                inside = (px / self.a) ** 2 + (py / self.b) ** 2 <= 1.0
-                depth = np.where(inside, d, -d)
-                bad = depth < need[cand]
-                if np.any(bad):
-                    idx = cand[bad]
-                    nx, ny = self.b * np.cos(t[bad]), self.a * np.sin(t[bad])
-                    nn = np.hypot(nx, ny)
-                    x[idx, 0] = qx[bad] - need[idx] * nx / nn
-                    x[idx, 1] = qy[bad] - need[idx] * ny / nn
-                    out[idx] = True
+            bad = depth < need[cand]
+            if np.any(bad):
+                idx = cand[bad]
+                nx, ny, nn = self.normal(t[bad])
+                x[idx, 0] = qx[bad] - need[idx] * nx / nn
+                x[idx, 1] = qy[bad] - need[idx] * ny / nn
+                out[idx] = True
         low = x[:, 2] < r
         high = x[:, 2] > self.length - r
         x[low, 2] = r[low]
@@ -540,22 +550,16 @@ def _soft_boundary(reg: PithRegion, x: np.ndarray, r: np.ndarray):
             f[hit, 1] -= m * x[hit, 1] / rho[hit]
             mags.append(m)
     else:
-        # (1 - F) min(a, b) bounds a point's depth from below (see PithRegion.project)
-        ef = np.sqrt((x[:, 0] / reg.a) ** 2 + (x[:, 1] / reg.b) ** 2)
-        shell = np.flatnonzero((1.0 - ef) * min(reg.a, reg.b) < need)
-        if shell.size:
-            depth = reg.depth(x[shell, :2])
-            side = need[shell] - depth
-            hit = side > 0.0
-            if np.any(hit):
-                idx = shell[hit]
-                _, _, t = closest_point_on_ellipse(x[idx, 0], x[idx, 1], reg.a, reg.b)
-                nx, ny = reg.b * np.cos(t), reg.a * np.sin(t)      # outward normal, unnormalised
-                nn = np.hypot(nx, ny)
-                m = np.sqrt(r[idx]) * side[hit] ** 1.5
-                f[idx, 0] -= m * nx / nn
-                f[idx, 1] -= m * ny / nn
-                mags.append(m)
+        shell, depth, _, _, t = reg.boundary_shell(x, need)
+        side = need[shell] - depth
+        hit = side > 0.0
+        if np.any(hit):
+            idx = shell[hit]
+            nx, ny, nn = reg.normal(t[hit])
+            m = np.sqrt(r[idx]) * side[hit] ** 1.5
+            f[idx, 0] -= m * nx / nn
+            f[idx, 1] -= m * ny / nn
+            mags.append(m)
     for excess, sign in ((r - x[:, 2], 1.0), (x[:, 2] - (reg.length - r), -1.0)):
         hit = excess > 0.0
         if np.any(hit):
