@@ -216,7 +216,7 @@ class _Chain:
         return r
 
     def analysis_dir(self, sub: str, response: str) -> Path:
-        return self.out / sub / ("analysis" if response == self.resp else f"analysis_{response}")
+        return self.out / sub / calibration_report.analysis_folder(response, self.resp)
 
     def screening(self):
         """(the first target's screening, carried along to two factors; every target's; a note)."""
@@ -268,7 +268,8 @@ class _Chain:
     def surfaces(self, pstudy, codes, coding, held, moved):
         """Central composite rounds: the next centred on a boundary optimum that misses the targets."""
         rounds = []
-        for k in range(int(self.st["ccd"].design.get("max_rounds", 1))):
+        max_rounds = int(self.st["ccd"].design.get("max_rounds", 1))
+        for k in range(max_rounds):
             sub = "ccd" if k == 0 else f"ccd{k + 1}"
             cstudy = ccd_study(self.st["ccd"], pstudy, self.st["screening"], coding, held)
             surfaces, models, sols = _surface_round(cstudy, sub, self.targets, self.sweep, self.analysis_dir,
@@ -276,7 +277,7 @@ class _Chain:
             best = sols[0]
             rounds.append({"folder": sub, "runs": self.counts[sub].n_runs, "desirability": best.desirability,
                            "coded": [float(x) for x in best.coded], "coding": dict(coding)})
-            if best.desirability >= 0.999 or k == int(self.st["ccd"].design.get("max_rounds", 1)) - 1:
+            if best.desirability >= 0.999 or k == max_rounds - 1:
                 break
             if not (np.abs(best.coded) >= 0.98 * _ccd_reach(cstudy.design, len(codes))).any():
                 break     # the surface's best lies inside its region: a wider search would not be supported
@@ -297,7 +298,7 @@ class _Chain:
                                         first_seed=first_seed)
         for t, m in zip(self.targets, models):
             v = vals[t.response]
-            name = f"validation{tag}.png" if t.response == self.resp else f"validation{tag}_{t.response}.png"
+            name = calibration_report.validation_png(t.response, self.resp, tag)
             shift = (offsets or {}).get(t.response, 0.0)      # the corrected optimum's prediction includes it
             plots.validation_plot(v.values, t.value, v.predicted + shift, m.unit, t.response,
                                   self.out / "optimum" / name)

@@ -22,6 +22,35 @@ def _u(unit: str) -> str:
     return unit if unit not in ("", "-") else "(-)"
 
 
+def analysis_folder(response: str, primary: str) -> str:
+    """A stage's analysis subfolder for ``response``: the first target's is plain ``analysis``."""
+    return "analysis" if response == primary else f"analysis_{response}"
+
+
+def validation_png(response: str, primary: str, tag: str = "") -> str:
+    """The validation plot's file name in optimum/ (``tag``: "" or "_corrected")."""
+    return f"validation{tag}.png" if response == primary else f"validation{tag}_{response}.png"
+
+
+def _validation_table(targets, vals, units, shift=None, predicted_label="model prediction",
+                      full: bool = True) -> List[str]:
+    """One row per target: the fresh packings' values, mean, sd, 95 % CI and the prediction (plus
+    ``shift``, per response). ``full``: the target's sd beside it, and a row of failed runs."""
+    lines = [f"| response | values | mean | sd | 95 % CI of the mean | target | target in CI | {predicted_label} |",
+             "|---|---|---|---|---|---|---|---|"]
+    for t in targets:
+        v = vals[t.response]
+        lines.append(f"| {t.response} ({_u(units[t.response])}) | {', '.join(f'{x:.4g}' for x in v.values)} | "
+                     f"{v.mean:.4g} | {v.sd:.3g} | {v.ci95[0]:.4g} to {v.ci95[1]:.4g} | {t.value:g}"
+                     f"{f' ± {t.sd:g}' if t.sd is not None and full else ''} | "
+                     f"{'yes' if v.ci95[0] <= t.value <= v.ci95[1] else 'no'} | "
+                     f"{v.predicted + (shift or {}).get(t.response, 0.0):.4g} |")
+        if v.failed and full:
+            lines.append(f"|  | failed or without a value: {'; '.join(f'{k}: {e}' for k, e in v.failed.items())} "
+                         "|  |  |  |  |  |  |")
+    return lines
+
+
 def target_checks(targets, vals, units, tolerance_pct: float) -> List[Tuple[str, bool]]:
     """(sentence, met) per target against its validation."""
     checks = []
@@ -87,14 +116,8 @@ def _screening_lines(st, res, counts, carried_note, alpha) -> List[str]:
 
 def _path_lines(res, counts, path_note) -> List[str]:
     path = res["path"]
-    resp = path.response
-    lines = ["## 2. Path of steepest ascent", "", f"Path: {path_note}. {counts['path'].n_runs} runs.", "",
-             "| step | " + " | ".join(f"{f.code} ({unit_label(f.unit) or '-'})" for f in path.factors) +
-             f" | {resp} ({_u(path.unit)}) | relative error (%) |", "|" + "---|" * (len(path.factors) + 3)]
-    for row in path.table.itertuples(index=False):
-        vals = list(row)
-        lines.append("| " + " | ".join([str(int(vals[0]))] + [f"{v:.4g}" for v in vals[1:-2]] +
-                                       [an.fmt(vals[-2]) or "none", an.fmt(vals[-1], 4)]) + " |")
+    lines = ["## 2. Path of steepest ascent", "", f"Path: {path_note}. {counts['path'].n_runs} runs.", ""]
+    lines += report.path_table(path, _u(path.unit), "none")
     lines += ["", f"Best step {path.best_step}; the central composite design is centred there with the "
                   f"neighbouring steps as coded -1 and +1.", "", "![Path](path/analysis/path.png)", ""]
     return lines
@@ -121,7 +144,7 @@ def _ccd_lines(res, counts) -> List[str]:
         lines += ["Moved inside the factors' physical limits: " + "; ".join(res["limit_notes"]) + ".", ""]
     for t in res["targets"]:
         surf = res["surfaces"][t.response]
-        sub = "analysis" if t.response == res["targets"][0].response else f"analysis_{t.response}"
+        sub = analysis_folder(t.response, res["targets"][0].response)
         lines += [f"**{t.response}** ({_u(surf.unit)}): R² = {surf.r2:.4f} (-), adjusted R² = {surf.r2_adj:.4f} (-), "
                   f"predicted R² = {surf.r2_pred:.4f} (-), adequate precision = {surf.adequate_precision:.4g} (-); "
                   f"removed terms: {', '.join(surf.removed) or 'none'}.", "",
@@ -159,23 +182,12 @@ def _validation_lines(res) -> List[str]:
         return ["## 5. Validation", "", "Not run (`--validate 0`).", ""]
     first = next(iter(vals.values()))
     lines = ["## 5. Validation", "", f"{len(first.seeds)} new packing seeds ({', '.join(map(str, first.seeds))}) "
-             f"at the chosen setting (runs in `{res.get('validation_folder')}`).", "",
-             "| response | values | mean | sd | 95 % CI of the mean | target | target in CI | model prediction |",
-             "|---|---|---|---|---|---|---|---|"]
+             f"at the chosen setting (runs in `{res.get('validation_folder')}`).", ""]
+    units = {t.response: res["surfaces"][t.response].unit for t in res["targets"]}
+    lines += _validation_table(res["targets"], vals, units) + [""]
+    primary = res["targets"][0].response
     for t in res["targets"]:
-        v = vals[t.response]
-        u = _u(res["surfaces"][t.response].unit)
-        lines.append(f"| {t.response} ({u}) | {', '.join(f'{x:.4g}' for x in v.values)} | {v.mean:.4g} | "
-                     f"{v.sd:.3g} | {v.ci95[0]:.4g} to {v.ci95[1]:.4g} | {t.value:g}"
-                     f"{f' ± {t.sd:g}' if t.sd is not None else ''} | "
-                     f"{'yes' if v.ci95[0] <= t.value <= v.ci95[1] else 'no'} | {v.predicted:.4g} |")
-        if v.failed:
-            lines.append(f"|  | failed or without a value: {'; '.join(f'{k}: {e}' for k, e in v.failed.items())} "
-                         "|  |  |  |  |  |  |")
-    lines.append("")
-    for t in res["targets"]:
-        name = "validation.png" if t.response == res["targets"][0].response else f"validation_{t.response}.png"
-        lines.append(f"![Validation {t.response}](optimum/{name})")
+        lines.append(f"![Validation {t.response}](optimum/{validation_png(t.response, primary)})")
     return lines + [""]
 
 
@@ -195,18 +207,12 @@ def _correction_lines(res) -> List[str]:
              + "), the optimum is sought again on the shifted surfaces and validated on the next "
              f"{len(next(iter(corr['validations'].values())).seeds)} seeds (runs in `{corr['folder']}`).", "",
              "New setting: " + ", ".join(f"{f.code} = {v:.4g} {unit_label(f.unit) or '(-)'}"
-                                          for f, v in zip(factors, best.actual)) + ".", "",
-             "| response | values | mean | sd | 95 % CI of the mean | target | target in CI | shifted prediction |",
-             "|---|---|---|---|---|---|---|---|"]
-    for t, m in zip(targets, models):
-        v = corr["validations"][t.response]
-        lines.append(f"| {t.response} ({_u(m.unit)}) | {', '.join(f'{x:.4g}' for x in v.values)} | {v.mean:.4g} | "
-                     f"{v.sd:.3g} | {v.ci95[0]:.4g} to {v.ci95[1]:.4g} | {t.value:g} | "
-                     f"{'yes' if v.ci95[0] <= t.value <= v.ci95[1] else 'no'} | "
-                     f"{v.predicted + corr['offsets'][t.response]:.4g} |")
-    lines.append("")
+                                          for f, v in zip(factors, best.actual)) + ".", ""]
+    units = {m.response: m.unit for m in models}
+    lines += _validation_table(targets, corr["validations"], units, shift=corr["offsets"],
+                               predicted_label="shifted prediction", full=False) + [""]
     for t in targets:
-        name = "validation_corrected.png" if t.response == targets[0].response else f"validation_corrected_{t.response}.png"
+        name = validation_png(t.response, targets[0].response, "_corrected")
         lines.append(f"![Corrected validation {t.response}](optimum/{name})")
     return lines + [""]
 

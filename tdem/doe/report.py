@@ -186,6 +186,18 @@ def _surface(ds, response, out, alpha, eliminate, plots_on, target) -> AnalysisO
     return AnalysisOutput("ccd", out, res, res.model, files)
 
 
+def path_table(pr, unit_text: str, missing: str) -> List[str]:
+    """The path's markdown table: each step's factor values, response and relative error;
+    ``missing`` stands where a step has no value."""
+    lines = ["| step | " + " | ".join(f"{f.code} ({unit_label(f.unit) or '-'})" for f in pr.factors) +
+             f" | {pr.response} ({unit_text}) | relative error (%) |", "|" + "---|" * (len(pr.factors) + 3)]
+    for r in pr.table.itertuples(index=False):
+        vals = list(r)
+        lines.append("| " + " | ".join([str(int(vals[0]))] + [f"{v:.4g}" for v in vals[1:-2]] +
+                                       [an.fmt(vals[-2]) or missing, an.fmt(vals[-1], 4)]) + " |")
+    return lines
+
+
 def _path(ds, response, out, target, plots_on) -> AnalysisOutput:
     pr = an.analyze_path(ds, target, response)
     files = []
@@ -202,15 +214,9 @@ def _path(ds, response, out, target, plots_on) -> AnalysisOutput:
     if plots_on:
         files.append(plots.path_plot(pr, out / "path.png"))
     u = pr.unit
-    head = "| step | " + " | ".join(f"{f.code} ({unit_label(f.unit) or '-'})" for f in pr.factors) + \
-           f" | {response} ({u}) | relative error (%) |"
     lines = [f"# Path of steepest ascent: {response}", "", f"Target: {target:g} {u}. Relative error R_E = "
-             f"|F_sim - F_target| / F_target x 100 % (seed paper eq. 7).", "", head,
-             "|" + "---|" * (len(pr.factors) + 3)]
-    for r in pr.table.itertuples(index=False):
-        vals = list(r)
-        lines.append("| " + " | ".join([str(int(vals[0]))] + [f"{v:.4g}" for v in vals[1:-2]] +
-                                       [an.fmt(vals[-2]) or "no value (see runs.csv)", an.fmt(vals[-1], 4)]) + " |")
+             f"|F_sim - F_target| / F_target x 100 % (seed paper eq. 7).", ""]
+    lines += path_table(pr, u, "no value (see runs.csv)")
     lines += ["", f"Best step: {pr.best_step} (relative error {pr.table['relative_error_pct'][pr.best_step]:.2f} %).",
               "Next design region (coded +-1 = neighbouring steps):", "",
               "| factor | low | centre | high | unit |", "|---|---|---|---|---|"]
