@@ -6,17 +6,14 @@ zero relative contact-point velocity.
 """
 import taichi as ti
 
-from tdem.engine import bond_law, runtime
+from tdem.engine import runtime
 from tdem.engine.bond_law import MODE_INTACT, MODE_SEPARATION, MODE_SHEAR, MODE_TENSILE
 from tdem.engine.contact import rotate_into_plane
 
-# the numpy function compiled as it stands: one formula for kernels, time step checks and tests
-cross_section = ti.func(bond_law.cross_section)
-
 
 @ti.func
-def spin_trig_free(vec, n, angle: float):
-    """Rotate a vector lying in the plane normal to n by angle about n, without trigonometry.
+def cayley_cos_sin(angle: float):
+    """(cos, sin) of a small angle without trigonometry.
 
     SPIR-V (Vulkan) has no f64 sin or cos, so there the rotation takes the
     Cayley (rational) form in t = tan(angle / 2): cos = (1 - t^2) / (1 + t^2),
@@ -31,50 +28,58 @@ def spin_trig_free(vec, n, angle: float):
     t = x * (1.0 + x2 * (1.0 / 3.0 + x2 * (2.0 / 15.0 + x2 * (17.0 / 315.0))))
     t2 = t * t
     inv = 1.0 / (1.0 + t2)
-    return vec * ((1.0 - t2) * inv) + n.cross(vec) * (2.0 * t * inv)
+    return (1.0 - t2) * inv, 2.0 * t * inv
 
 
 @ti.func
-def spin_about(vec, n, angle: float):
-    """Rotate a vector lying in the plane normal to n by angle about n.
+def spin_trig_free(vec, n, angle: float):
+    """Rotate a vector lying in the plane normal to n by angle about n, without trigonometry."""
+    c, s = cayley_cos_sin(angle)
+    return vec * c + n.cross(vec) * s
 
-    cos/sin wherever the backend has them in the working precision, so CPU
-    and CUDA results stay those of the original form; the trig-free form only
-    on Vulkan in f64 (tdem.engine.runtime.trig_free_spin).
-    """
-    out = vec
+
+@ti.func
+def spin_cos_sin(angle: float):
+    """(cos, sin) of the spin angle: trigonometry wherever the backend has it in the working
+    precision, so CPU and CUDA keep the original form; the Cayley form only on Vulkan in f64
+    (tdem.engine.runtime.trig_free_spin)."""
+    c, s = 1.0, 0.0
     if ti.static(runtime.trig_free_spin()):
-        out = spin_trig_free(vec, n, angle)
+        c, s = cayley_cos_sin(angle)
     else:
-        out = vec * ti.cos(angle) + n.cross(vec) * ti.sin(angle)
-    return out
+        c, s = ti.cos(angle), ti.sin(angle)
+    return c, s
 
 
 @ti.func
-def bond_update(n_old, n, v_rel, w_rel, w_mean_n: float, f_n: float, f_t, m_n: float, m_t,
-                kn: float, kt: float, rb: float, dt: float):
-    """Advance one bond by dt; return the new (f_n, f_t, m_n, m_t)."""
-    area, j_polar, i_bend = cross_section(rb)
-    angle = w_mean_n * dt
-    f_t_rot = spin_about(rotate_into_plane(f_t, n), n, angle)
-    m_t_rot = spin_about(rotate_into_plane(m_t, n), n, angle)
+def bond_update(n, v_rel, w_rel, w_mean_n: float, f_n: float, f_t, m_n: float, m_t, k_normal: float,
+                k_shear: float, k_twist: float, k_bend: float, dt: float):
+    """Advance one bond by dt; return the new (f_n, f_t, m_n, m_t).
+
+    The stiffnesses are the bond's, S_n A, S_t A, S_t J and S_n I (bond_law.bond_constants).
+    """
+    c, s = spin_cos_sin(w_mean_n * dt)
+    f_t_in = rotate_into_plane(f_t, n)
+    m_t_in = rotate_into_plane(m_t, n)
+    f_t_rot = f_t_in * c + n.cross(f_t_in) * s
+    m_t_rot = m_t_in * c + n.cross(m_t_in) * s
     v_n = v_rel.dot(n)
     v_t = v_rel - v_n * n
     w_n = w_rel.dot(n)
     w_t = w_rel - w_n * n
-    f_n_new = f_n + v_n * kn * area * dt
-    f_t_new = f_t_rot - v_t * (kt * area * dt)
-    m_n_new = m_n - w_n * kt * j_polar * dt
-    m_t_new = m_t_rot - w_t * (kn * i_bend * dt)
+    f_n_new = f_n + v_n * k_normal * dt
+    f_t_new = f_t_rot - v_t * (k_shear * dt)
+    m_n_new = m_n - w_n * k_twist * dt
+    m_t_new = m_t_rot - w_t * (k_bend * dt)
     return f_n_new, f_t_new, m_n_new, m_t_new
 
 
 @ti.func
-def bond_stresses(f_n: float, f_t, m_n: float, m_t, rb: float):
+def bond_stresses(f_n: float, f_t, m_n: float, m_t, inverse_area: float, radius_over_polar: float,
+                  radius_over_bend: float):
     """Maximum tensile and shear stress on the bond's cross-section (Pa)."""
-    area, j_polar, i_bend = cross_section(rb)
-    sigma = f_n / area + m_t.norm() * rb / i_bend
-    tau = f_t.norm() / area + ti.abs(m_n) * rb / j_polar
+    sigma = f_n * inverse_area + m_t.norm() * radius_over_bend
+    tau = f_t.norm() * inverse_area + ti.abs(m_n) * radius_over_polar
     return sigma, tau
 
 
@@ -92,14 +97,10 @@ def failure_mode(sigma: float, tau: float, sigma_c: float, tau_c: float, separat
 
 
 @ti.func
-def damping_force(v_rel, n, kn: float, kt: float, rb: float, damping_ratio: float, m_i: float, m_j: float):
+def damping_force(v_rel, n, c_normal: float, c_shear: float):
     """Viscous force of the bond springs on j, 2 zeta sqrt(k A m*) per direction (zero when zeta = 0)."""
     f_damp = ti.Vector([0.0, 0.0, 0.0])
-    if damping_ratio > 0.0:
-        area, _, _ = cross_section(rb)
-        m_red = m_i * m_j / (m_i + m_j)
-        c_n = 2.0 * damping_ratio * ti.sqrt(kn * area * m_red)
-        c_t = 2.0 * damping_ratio * ti.sqrt(kt * area * m_red)
+    if c_normal > 0.0 or c_shear > 0.0:
         vn = v_rel.dot(n)
-        f_damp = -c_n * vn * n - c_t * (v_rel - vn * n)
+        f_damp = -c_normal * vn * n - c_shear * (v_rel - vn * n)
     return f_damp

@@ -16,7 +16,7 @@ from typing import List, Sequence
 
 import numpy as np
 
-from tdem.engine.bond_law import bond_parameters
+from tdem.engine.bond_law import bond_constants, bond_parameters
 from tdem.engine.model import Model
 from tdem.engine.runtime import cpu_thread_count, ensure_runtime
 from tdem.errors import BackendError, SceneError, SimulationAborted
@@ -234,18 +234,13 @@ class Engine:
 
         i, j = pairs[:, 0].astype(np.int32), pairs[:, 1].astype(np.int32)
         d = pos[j] - pos[i]
-        normal = d / np.linalg.norm(d, axis=1, keepdims=True)
         s.b_i.from_numpy(padded(i, np.int32))
         s.b_j.from_numpy(padded(j, np.int32))
         s.b_rb.from_numpy(padded(column("disk_radius_m"), f))
-        s.b_kn.from_numpy(padded(column("normal_stiffness_per_area_N_per_m3"), f))
-        s.b_kt.from_numpy(padded(column("shear_stiffness_per_area_N_per_m3"), f))
-        s.b_sigc.from_numpy(padded(column("critical_normal_stress_Pa"), f))
-        s.b_tauc.from_numpy(padded(column("critical_shear_stress_Pa"), f))
-        s.b_damp.from_numpy(padded(column("damping_ratio"), f))
-        s.b_sep.from_numpy(padded(column("separation_distance_m"), f))
-        s.b_len0.from_numpy(padded(np.linalg.norm(d, axis=1), f))
-        s.b_n.from_numpy(padded(normal, f))
+        radius, mass = self.read("r").astype(float), self.read("m").astype(float)
+        constants = bond_constants({key: column(key) for key in params[0]}, np.linalg.norm(d, axis=1),
+                                   radius[i], radius[j], mass[i], mass[j])
+        s.b_const.from_numpy(padded(constants, f))
         s.b_state.from_numpy(np.zeros(s.B, np.int32))
         s.b_time.from_numpy(np.full(s.B, np.nan, f))
         # per-particle reverse index: the bond's side is 0 for i, 1 for j

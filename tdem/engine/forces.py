@@ -12,6 +12,7 @@ costs nothing at run time.
 import taichi as ti
 
 from tdem.engine.bond import MODE_INTACT, bond_stresses, bond_update, damping_force, failure_mode
+from tdem.engine.bond_law import BC
 from tdem.engine.contact import hertz_mindlin, rolling_torque
 from tdem.engine.neighbours import pair_end
 from tdem.engine.scope import bond_span, particle_span, sync
@@ -71,31 +72,34 @@ def bond_phase(s: ti.template(), r0: ti.i32, mode: ti.template(), step_share: fl
             i = s.b_i[b]
             j = s.b_j[b]
             r = s.rep[i]
+            c = s.b_const[b]
             dt_hist = s.dt[r] * step_share
             d = s.x[j] - s.x[i]
             dist = d.norm()
             n = d / dist
-            ci = n * (dist * s.r[i] / (s.r[i] + s.r[j]))
-            cj = -n * (dist * s.r[j] / (s.r[i] + s.r[j]))
+            ci = n * (dist * c[BC["branch_share_i"]])
+            cj = -n * (dist * c[BC["branch_share_j"]])
             v_rel = s.v[j] + s.w[j].cross(cj) - s.v[i] - s.w[i].cross(ci)
             w_rel = s.w[j] - s.w[i]
             w_mean_n = 0.5 * (s.w[i] + s.w[j]).dot(n)
-            rb = s.b_rb[b]
-            fn, ft, mn, mt = bond_update(s.b_n[b], n, v_rel, w_rel, w_mean_n, s.b_fn[b], s.b_ft[b],
-                                         s.b_mn[b], s.b_mt[b], s.b_kn[b], s.b_kt[b], rb, dt_hist)
+            fn, ft, mn, mt = bond_update(n, v_rel, w_rel, w_mean_n, s.b_fn[b], s.b_ft[b], s.b_mn[b], s.b_mt[b],
+                                         c[BC["normal_stiffness_N_per_m"]], c[BC["shear_stiffness_N_per_m"]],
+                                         c[BC["twist_stiffness_N_m"]], c[BC["bend_stiffness_N_m"]], dt_hist)
             s.b_fn[b] = fn
             s.b_ft[b] = ft
             s.b_mn[b] = mn
             s.b_mt[b] = mt
-            s.b_n[b] = n
-            sigma, tau = bond_stresses(fn, ft, mn, mt, rb)
-            s.b_sig_ratio[b] = sigma / s.b_sigc[b]
-            s.b_tau_ratio[b] = tau / s.b_tauc[b]
-            s.b_sep_ratio[b] = (dist - s.b_len0[b]) / (s.b_sep[b] - s.b_len0[b])
+            sigma_c = c[BC["critical_normal_stress_Pa"]]
+            tau_c = c[BC["critical_shear_stress_Pa"]]
+            sigma, tau = bond_stresses(fn, ft, mn, mt, c[BC["inverse_area_per_m2"]],
+                                       c[BC["radius_over_polar_per_m3"]], c[BC["radius_over_bend_per_m3"]])
+            s.b_sig_ratio[b] = sigma / sigma_c
+            s.b_tau_ratio[b] = tau / tau_c
+            s.b_sep_ratio[b] = (dist - c[BC["length_at_formation_m"]]) * c[BC["inverse_separation_span_per_m"]]
             separated = 0
-            if s.break_on_separation[r] == 1 and dist > s.b_sep[b]:
+            if s.break_on_separation[r] == 1 and dist > c[BC["separation_distance_m"]]:
                 separated = 1
-            failure = failure_mode(sigma, tau, s.b_sigc[b], s.b_tauc[b], separated)
+            failure = failure_mode(sigma, tau, sigma_c, tau_c, separated)
             if failure != MODE_INTACT:
                 s.b_state[b] = failure
                 s.b_time[b] = s.time[r]
@@ -103,7 +107,8 @@ def bond_phase(s: ti.template(), r0: ti.i32, mode: ti.template(), step_share: fl
                 s.b_ti[b] = ti.Vector([0.0, 0.0, 0.0])
                 s.b_tj[b] = ti.Vector([0.0, 0.0, 0.0])
             else:
-                f_j = -fn * n + ft + damping_force(v_rel, n, s.b_kn[b], s.b_kt[b], rb, s.b_damp[b], s.m[i], s.m[j])
+                f_j = -fn * n + ft + damping_force(v_rel, n, c[BC["normal_damping_N_s_per_m"]],
+                                                   c[BC["shear_damping_N_s_per_m"]])
                 s.b_f[b] = -f_j
                 s.b_tj[b] = mn * n + mt + cj.cross(f_j)
                 s.b_ti[b] = -(mn * n + mt) + ci.cross(-f_j)

@@ -18,6 +18,8 @@ so forces are gathered per particle with no float atomics.
 """
 import taichi as ti
 
+from tdem.engine.bond_law import BOND_CONSTANTS
+
 
 @ti.data_oriented
 class State:
@@ -126,20 +128,14 @@ class State:
         self.bond_hi = ti.field(ti.i32, self.R)
         self.b_i = ti.field(ti.i32, B)
         self.b_j = ti.field(ti.i32, B)
-        self.b_rb = ti.field(float, B)
-        self.b_kn = ti.field(float, B)
-        self.b_kt = ti.field(float, B)
-        self.b_sigc = ti.field(float, B)
-        self.b_tauc = ti.field(float, B)
-        self.b_sep = ti.field(float, B)                # separation distance that ends the bond
-        self.b_len0 = ti.field(float, B)               # centre distance at formation
-        self.b_sep_ratio = ti.field(float, B)          # (distance - len0) / (b_sep - len0)
-        self.b_damp = ti.field(float, B)               # viscous damping ratio of the bond springs
+        self.b_rb = ti.field(float, B)                 # disk radius (read back for the bond table)
+        # the per-bond constants of the law, bond_law.BOND_CONSTANTS, side by side
+        self.b_const = ti.Vector.field(len(BOND_CONSTANTS), float, B)
+        self.b_sep_ratio = ti.field(float, B)          # (distance - len0) / (separation distance - len0)
         self.b_fn = ti.field(float, B)
         self.b_ft = ti.Vector.field(3, float, B)
         self.b_mn = ti.field(float, B)
         self.b_mt = ti.Vector.field(3, float, B)
-        self.b_n = ti.Vector.field(3, float, B)
         self.b_state = ti.field(ti.i32, B)
         self.b_time = ti.field(float, B)
         self.b_sig_ratio = ti.field(float, B)
