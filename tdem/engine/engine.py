@@ -19,6 +19,7 @@ import numpy as np
 from tdem.engine.bond_law import bond_constants, bond_parameters
 from tdem.engine.model import Model
 from tdem.engine.runtime import cpu_thread_count, ensure_runtime
+from tdem.engine.scope import MAX_WORKERS
 from tdem.errors import BackendError, SceneError, SimulationAborted
 
 # Measured crossover on 2 CPU threads (docs/benchmarks.md, section 1): the serial
@@ -148,6 +149,9 @@ class Engine:
                 raise SceneError(f"{first.source}: simulation.cpu_workers = {first.cpu_workers} but Taichi runs "
                                  f"{self.threads} CPU thread(s) in this process; use at most {self.threads} "
                                  f"(or set simulation.threads)")
+            if first.cpu_workers > MAX_WORKERS:
+                raise SceneError(f"{first.source}: simulation.cpu_workers = {first.cpu_workers} is more than the "
+                                 f"{MAX_WORKERS} workers one run can be split between; use at most {MAX_WORKERS}")
             self.split_workers = int(first.cpu_workers)
         self._launch(initialise, s)
 

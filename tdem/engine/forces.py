@@ -15,7 +15,7 @@ from tdem.engine.bond import MODE_INTACT, bond_stresses, bond_update, damping_fo
 from tdem.engine.bond_law import BC
 from tdem.engine.contact import hertz_mindlin, rolling_torque
 from tdem.engine.neighbours import pair_end
-from tdem.engine.scope import bond_span, particle_span, sync
+from tdem.engine.scope import for_each_bond, for_each_particle, sync
 
 
 @ti.func
@@ -32,11 +32,14 @@ def compute_forces(s: ti.template(), r0: ti.i32, mode: ti.template(), step_share
 @ti.func
 def pair_phase(s: ti.template(), r0: ti.i32, mode: ti.template(), step_share: float):
     """Hertz-Mindlin force and torques of each contact pair, once per pair at its owner i."""
-    p_lo, p_hi = particle_span(s, r0, mode)
-    for i in range(p_lo, p_hi):
-        r = s.rep[i]
-        if s.active[r] == 0:
-            continue
+    for_each_particle(s, r0, mode, pairs_of, step_share)
+
+
+@ti.func
+def pairs_of(s: ti.template(), i: ti.i32, step_share: float):
+    """The contact pairs that particle i owns."""
+    r = s.rep[i]
+    if s.active[r] == 1:
         dt_hist = s.dt[r] * step_share
         for k in range(s.own_off[i], ti.min(s.own_off[i] + s.own_cnt[i], pair_end(s, r))):
             j = s.pair_j[k]
@@ -66,52 +69,56 @@ def pair_phase(s: ti.template(), r0: ti.i32, mode: ti.template(), step_share: fl
 @ti.func
 def bond_phase(s: ti.template(), r0: ti.i32, mode: ti.template(), step_share: float):
     """Each intact bond: increment, stresses and failure ratios, breakage, then its force and torques."""
-    b_lo, b_hi = bond_span(s, r0, mode)
-    for b in range(b_lo, b_hi):
-        if s.b_state[b] == MODE_INTACT and s.active[s.rep[s.b_i[b]]] == 1:
-            i = s.b_i[b]
-            j = s.b_j[b]
-            r = s.rep[i]
-            c = s.b_const[b]
-            dt_hist = s.dt[r] * step_share
-            d = s.x[j] - s.x[i]
-            dist = d.norm()
-            n = d / dist
-            ci = n * (dist * c[BC["branch_share_i"]])
-            cj = -n * (dist * c[BC["branch_share_j"]])
-            v_rel = s.v[j] + s.w[j].cross(cj) - s.v[i] - s.w[i].cross(ci)
-            w_rel = s.w[j] - s.w[i]
-            w_mean_n = 0.5 * (s.w[i] + s.w[j]).dot(n)
-            fn, ft, mn, mt = bond_update(n, v_rel, w_rel, w_mean_n, s.b_fn[b], s.b_ft[b], s.b_mn[b], s.b_mt[b],
-                                         c[BC["normal_stiffness_N_per_m"]], c[BC["shear_stiffness_N_per_m"]],
-                                         c[BC["twist_stiffness_N_m"]], c[BC["bend_stiffness_N_m"]], dt_hist)
-            s.b_fn[b] = fn
-            s.b_ft[b] = ft
-            s.b_mn[b] = mn
-            s.b_mt[b] = mt
-            sigma_c = c[BC["critical_normal_stress_Pa"]]
-            tau_c = c[BC["critical_shear_stress_Pa"]]
-            sigma, tau = bond_stresses(fn, ft, mn, mt, c[BC["inverse_area_per_m2"]],
-                                       c[BC["radius_over_polar_per_m3"]], c[BC["radius_over_bend_per_m3"]])
-            s.b_sig_ratio[b] = sigma / sigma_c
-            s.b_tau_ratio[b] = tau / tau_c
-            s.b_sep_ratio[b] = (dist - c[BC["length_at_formation_m"]]) * c[BC["inverse_separation_span_per_m"]]
-            separated = 0
-            if s.break_on_separation[r] == 1 and dist > c[BC["separation_distance_m"]]:
-                separated = 1
-            failure = failure_mode(sigma, tau, sigma_c, tau_c, separated)
-            if failure != MODE_INTACT:
-                s.b_state[b] = failure
-                s.b_time[b] = s.time[r]
-                s.b_f[b] = ti.Vector([0.0, 0.0, 0.0])
-                s.b_ti[b] = ti.Vector([0.0, 0.0, 0.0])
-                s.b_tj[b] = ti.Vector([0.0, 0.0, 0.0])
-            else:
-                f_j = -fn * n + ft + damping_force(v_rel, n, c[BC["normal_damping_N_s_per_m"]],
-                                                   c[BC["shear_damping_N_s_per_m"]])
-                s.b_f[b] = -f_j
-                s.b_tj[b] = mn * n + mt + cj.cross(f_j)
-                s.b_ti[b] = -(mn * n + mt) + ci.cross(-f_j)
+    for_each_bond(s, r0, mode, bond_step, step_share)
+
+
+@ti.func
+def bond_step(s: ti.template(), b: ti.i32, step_share: float):
+    """One bond's step, when it is intact."""
+    if s.b_state[b] == MODE_INTACT and s.active[s.rep[s.b_i[b]]] == 1:
+        i = s.b_i[b]
+        j = s.b_j[b]
+        r = s.rep[i]
+        c = s.b_const[b]
+        dt_hist = s.dt[r] * step_share
+        d = s.x[j] - s.x[i]
+        dist = d.norm()
+        n = d / dist
+        ci = n * (dist * c[BC["branch_share_i"]])
+        cj = -n * (dist * c[BC["branch_share_j"]])
+        v_rel = s.v[j] + s.w[j].cross(cj) - s.v[i] - s.w[i].cross(ci)
+        w_rel = s.w[j] - s.w[i]
+        w_mean_n = 0.5 * (s.w[i] + s.w[j]).dot(n)
+        fn, ft, mn, mt = bond_update(n, v_rel, w_rel, w_mean_n, s.b_fn[b], s.b_ft[b], s.b_mn[b], s.b_mt[b],
+                                     c[BC["normal_stiffness_N_per_m"]], c[BC["shear_stiffness_N_per_m"]],
+                                     c[BC["twist_stiffness_N_m"]], c[BC["bend_stiffness_N_m"]], dt_hist)
+        s.b_fn[b] = fn
+        s.b_ft[b] = ft
+        s.b_mn[b] = mn
+        s.b_mt[b] = mt
+        sigma_c = c[BC["critical_normal_stress_Pa"]]
+        tau_c = c[BC["critical_shear_stress_Pa"]]
+        sigma, tau = bond_stresses(fn, ft, mn, mt, c[BC["inverse_area_per_m2"]],
+                                   c[BC["radius_over_polar_per_m3"]], c[BC["radius_over_bend_per_m3"]])
+        s.b_sig_ratio[b] = sigma / sigma_c
+        s.b_tau_ratio[b] = tau / tau_c
+        s.b_sep_ratio[b] = (dist - c[BC["length_at_formation_m"]]) * c[BC["inverse_separation_span_per_m"]]
+        separated = 0
+        if s.break_on_separation[r] == 1 and dist > c[BC["separation_distance_m"]]:
+            separated = 1
+        failure = failure_mode(sigma, tau, sigma_c, tau_c, separated)
+        if failure != MODE_INTACT:
+            s.b_state[b] = failure
+            s.b_time[b] = s.time[r]
+            s.b_f[b] = ti.Vector([0.0, 0.0, 0.0])
+            s.b_ti[b] = ti.Vector([0.0, 0.0, 0.0])
+            s.b_tj[b] = ti.Vector([0.0, 0.0, 0.0])
+        else:
+            f_j = -fn * n + ft + damping_force(v_rel, n, c[BC["normal_damping_N_s_per_m"]],
+                                               c[BC["shear_damping_N_s_per_m"]])
+            s.b_f[b] = -f_j
+            s.b_tj[b] = mn * n + mt + cj.cross(f_j)
+            s.b_ti[b] = -(mn * n + mt) + ci.cross(-f_j)
 
 
 @ti.func
@@ -147,11 +154,13 @@ def wall_contacts(s: ti.template(), i: ti.i32, r: ti.i32, dt_hist: float, f_in, 
 @ti.func
 def gather_phase(s: ti.template(), r0: ti.i32, mode: ti.template(), step_share: float):
     """Per particle: owned and partner pairs, bonds, walls, body forces, local damping, second half-kick."""
-    p_lo, p_hi = particle_span(s, r0, mode)
-    for i in range(p_lo, p_hi):
-        r = s.rep[i]
-        if s.active[r] == 0:
-            continue
+    for_each_particle(s, r0, mode, gather_one, step_share)
+
+
+@ti.func
+def gather_one(s: ti.template(), i: ti.i32, step_share: float):
+    r = s.rep[i]
+    if s.active[r] == 1:
         dt_hist = s.dt[r] * step_share
         dt_kick = 0.5 * s.dt[r] * step_share
         end = pair_end(s, r)

@@ -13,15 +13,35 @@ takes a compile-time ``mode`` and an index ``k``:
   whose work is serial by nature (prefix sums, clocks) go to worker 0, and
   ``sync`` is a barrier between loops that read what another worker wrote.
 
-A particle's, pair's or bond's arithmetic is the same in every mode, each
-reduction is a gather in a fixed order, and the integer atomics of a rebuild
-are followed by sorts: all modes compute the same bits.
+The three loops that carry nearly all of a step's work (contact pairs, bonds,
+the per-particle gather) go through :func:`for_each_particle` and
+:func:`for_each_bond`. In WORKER mode they hand out their indices in chunks:
+each worker claims its own share's chunks from the front, then the other
+workers' from their backs. A worker on a core that something else holds for
+a while is then relieved by the others instead of waited for at the next
+barrier (on the 2-core container both cores' speed varies by tens of per
+cent from one second to the next).
+
+A particle's, pair's or bond's arithmetic is the same in every mode and
+whichever worker does it, each reduction is a gather in a fixed order, and
+the integer atomics of a rebuild are followed by sorts: all modes compute
+the same bits.
 """
 import taichi as ti
 
 ALL = 0
 SOLO = 1
 WORKER = 2
+
+# chunks that WORKER mode's dynamic loops hand out: about 10 us of work each on the coarse stalk
+PARTICLE_CHUNK = 64
+BOND_CHUNK = 128
+# the pair and bond loops run between the same two barriers, so they claim from separate lanes
+LANE_PARTICLES = 0
+LANE_BONDS = 1
+# each worker counts its dynamic loops in its own cache line (16 i32)
+MAX_WORKERS = 256
+GEN_STRIDE = 16
 
 
 @ti.func
@@ -160,3 +180,53 @@ def sync_if(s: ti.template(), mode: ti.template(), gate: ti.i32):
     if ti.static(mode == WORKER):
         if gate == 1:
             sync(s, mode)
+
+
+@ti.func
+def for_each_particle(s: ti.template(), k: ti.i32, mode: ti.template(), body: ti.template(), arg):
+    """body(s, i, arg) for each particle i of the scope (chunked between the workers in WORKER mode)."""
+    lo, hi = 0, s.N
+    if ti.static(mode == SOLO):
+        lo, hi = s.p_lo[k], s.p_hi[k]
+    _for_each(s, k, mode, lo, hi, PARTICLE_CHUNK, LANE_PARTICLES, body, arg)
+
+
+@ti.func
+def for_each_bond(s: ti.template(), k: ti.i32, mode: ti.template(), body: ti.template(), arg):
+    """body(s, b, arg) for each bond b of the scope (chunked between the workers in WORKER mode)."""
+    lo, hi = 0, s.n_bonds[None]
+    if ti.static(mode == SOLO):
+        lo, hi = s.bond_lo[k], s.bond_hi[k]
+    _for_each(s, k, mode, lo, hi, BOND_CHUNK, LANE_BONDS, body, arg)
+
+
+@ti.func
+def _for_each(s: ti.template(), k: ti.i32, mode: ti.template(), lo: ti.i32, hi: ti.i32, chunk: ti.template(),
+              lane: ti.template(), body: ti.template(), arg):
+    if ti.static(mode != WORKER):
+        for i in range(lo, hi):
+            body(s, i, arg)
+    else:
+        # Every worker runs the same dynamic loops in the same order, so their counters agree and
+        # each loop has a number of its own: a chunk is claimed by raising its mark to that
+        # number, which succeeds for exactly one worker. A worker stops walking a share at its
+        # first failed claim: from there on the share's owner (walking up) or a thief (walking
+        # down from the end, and only the first thief gets the end) has taken the rest.
+        workers = s.workers[None]
+        number = s.loop_number[k * GEN_STRIDE] + 1
+        s.loop_number[k * GEN_STRIDE] = number
+        n_chunks = (hi - lo + chunk - 1) // chunk
+        for seg in range(workers):
+            owner = (k + seg) % workers
+            c_lo, c_hi = share(0, n_chunks, owner, workers)
+            walking = 1
+            for u in range(c_hi - c_lo):
+                if walking == 1:
+                    c = c_lo + u
+                    if seg > 0:
+                        c = c_hi - 1 - u
+                    if ti.atomic_max(s.chunk_mark[lane, c], number) < number:
+                        for i in range(lo + c * chunk, ti.min(lo + (c + 1) * chunk, hi)):
+                            body(s, i, arg)
+                    else:
+                        walking = 0

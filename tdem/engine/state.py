@@ -19,6 +19,7 @@ so forces are gathered per particle with no float atomics.
 import taichi as ti
 
 from tdem.engine.bond_law import BOND_CONSTANTS
+from tdem.engine.scope import BOND_CHUNK, GEN_STRIDE, MAX_WORKERS, PARTICLE_CHUNK
 
 
 @ti.data_oriented
@@ -156,6 +157,10 @@ class State:
         self.barrier_count = ti.field(ti.i32, ())
         self.barrier_generation = ti.field(ti.i32, ())
         self.barrier_spin = ti.field(ti.i32, ())
+        # the chunks the workers' dynamic loops claim (scope.for_each_particle / for_each_bond)
+        chunks = max(-(-self.N // PARTICLE_CHUNK), -(-self.B // BOND_CHUNK), 1)
+        self.chunk_mark = ti.field(ti.i32, (2, chunks))
+        self.loop_number = ti.field(ti.i32, MAX_WORKERS * GEN_STRIDE)
         self.overflow = ti.field(ti.i32, R)            # pairs needed when the segment overflowed
         self.n_rebuilds = ti.field(ti.i32, R)
         self.n_pairs = ti.field(ti.i32, R)
