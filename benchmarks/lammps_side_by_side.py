@@ -1,6 +1,7 @@
 """tdem and LAMMPS (BPM + GRANULAR packages) on the same bonded stalk specimen.
 
     python benchmarks/lammps_side_by_side.py [--quick] [--scene PATH] [--steps N] [--repeats R] [--out FILE.json]
+    python benchmarks/lammps_side_by_side.py --packing N [--repeats R] [--out FILE.json]
 
 One specimen is built by tdem (default scenes/orss_coarse.toml, about 2,900
 spheres and 10,000 bonds; ``--quick``: scenes/orss_mini.toml). The same
@@ -16,6 +17,14 @@ same number of steps are then run by
   ``fix wall/gran/region`` on a moving plane region, with 1 and 2 MPI ranks
   (mpich's ``mpiexec``; the GRANULAR and BPM styles have no OpenMP variants in
   this build, so plain MPI is LAMMPS's way to use 2 cores).
+
+With ``--packing N`` the specimen is instead the no-bond packing case of
+``benchmarks/run.py`` (about N glass spheres on a jittered lattice 1 % closer
+than a diameter, in a box of six steel planes, the top one moving down at
+0.1 m/s), built as run.py builds it; LAMMPS runs it with
+``atom_style sphere``, ``pair_style granular`` and ``fix nve/sphere``, the side
+walls as ``fix wall/gran ... xplane/yplane``; gravity and rolling friction are
+off in both.
 
 With ``--repeats R`` the runs alternate (tdem 1, LAMMPS 1, tdem 2, LAMMPS 2,
 R times over) and the median of each is reported, with every repeat's speed
@@ -87,6 +96,24 @@ COMPARE_OVERRIDES = [
 ]
 
 
+def packing_case(n_target: int, threads: int, workers: int):
+    """The no-bond packing case of benchmarks/run.py, as compared with LAMMPS GRANULAR.
+
+    Built as a Scene in Python, as run.py does: its lattice is 1 % closer than a diameter,
+    so spheres overlap each other and the walls by more than the resting contacts a scene
+    file may hold. Rolling friction and gravity are off (LAMMPS's input has neither).
+    """
+    import dataclasses
+
+    from run import packing_scene
+
+    scene = packing_scene(n_target, "cpu", threads)
+    sim_cfg = dataclasses.replace(scene.simulation, gravity_m_per_s2=(0.0, 0.0, 0.0),
+                                  cpu_workers=workers if workers > 1 else None)
+    interactions = tuple(dataclasses.replace(i, rolling_friction=0.0) for i in scene.interactions)
+    return dataclasses.replace(scene, simulation=sim_cfg, interactions=interactions)
+
+
 # ----------------------------------------------------------------- tdem side
 def tdem_worker(args) -> int:
     """Run tdem in this process with args.threads threads; write curve and timing (and the specimen)."""
@@ -98,7 +125,10 @@ def tdem_worker(args) -> int:
     if args.split_run and args.worker_threads > 1:
         # one run split between the threads (stepper.steps_workers) instead of the automatic kernel
         overrides.append(f"simulation.cpu_workers={args.worker_threads}")
-    scene = load_scene(args.scene, overrides)
+    if args.packing:
+        scene = packing_case(args.packing, args.worker_threads, args.worker_threads if args.split_run else 1)
+    else:
+        scene = load_scene(args.scene, overrides)
     t0 = time.perf_counter()
     sim = Simulation(scene)
     work = Path(args.workdir)
@@ -158,7 +188,11 @@ def export_specimen(sim, scene, path: Path) -> None:
     st = sim.state()
     pairs = np.asarray(sim.bonds().i), np.asarray(sim.bonds().j)
     pairs = np.stack(pairs, 1)
-    params = sim.bond_parameters(pairs)
+    if len(pairs):
+        params = sim.bond_parameters(pairs)
+    else:   # a granular packing: no bond law
+        params = {key: np.zeros(0) for key in ("normal_stiffness_per_area_N_per_m3",
+                                               "shear_stiffness_per_area_N_per_m3", "disk_radius_m")}
     mats = scene.materials
     used = sorted(set(sim.assembly.material.tolist()))
     if len(used) != 1:
@@ -233,14 +267,22 @@ def lammps_inputs(spec: dict, steps: int, sample: int, work: Path) -> Path:
     hi = x.max(axis=0) + 4 * r.max()
     lo[2] = min(lo[2], float(spec["bottom_z"]) - r.max())
     hi[2] = max(hi[2], float(spec["top_z"]) + r.max())
-    lines = ["tdem specimen for LAMMPS", "", f"{n} atoms", "1 atom types", f"{len(bi)} bonds",
-             f"{len(kinds)} bond types", "", f"{lo[0]:.12g} {hi[0]:.12g} xlo xhi", f"{lo[1]:.12g} {hi[1]:.12g} ylo yhi",
-             f"{lo[2]:.12g} {hi[2]:.12g} zlo zhi", "", "Atoms # bpm/sphere", ""]
-    # bpm/sphere atom line: id molecule type diameter density x y z
-    lines += [f"{k + 1} 1 1 {2 * r[k]:.17g} {density[k]:.17g} {x[k, 0]:.17g} {x[k, 1]:.17g} {x[k, 2]:.17g}"
-              for k in range(n)]
-    lines += ["", "Bonds", ""]
-    lines += [f"{k + 1} {bond_type[k] + 1} {bi[k] + 1} {bj[k] + 1}" for k in range(len(bi))]
+    bonded = len(bi) > 0
+    box = ["", f"{lo[0]:.12g} {hi[0]:.12g} xlo xhi", f"{lo[1]:.12g} {hi[1]:.12g} ylo yhi",
+           f"{lo[2]:.12g} {hi[2]:.12g} zlo zhi", ""]
+    if bonded:
+        lines = ["tdem specimen for LAMMPS", "", f"{n} atoms", "1 atom types", f"{len(bi)} bonds",
+                 f"{len(kinds)} bond types"] + box + ["Atoms # bpm/sphere", ""]
+        # bpm/sphere atom line: id molecule type diameter density x y z
+        lines += [f"{k + 1} 1 1 {2 * r[k]:.17g} {density[k]:.17g} {x[k, 0]:.17g} {x[k, 1]:.17g} {x[k, 2]:.17g}"
+                  for k in range(n)]
+        lines += ["", "Bonds", ""]
+        lines += [f"{k + 1} {bond_type[k] + 1} {bi[k] + 1} {bj[k] + 1}" for k in range(len(bi))]
+    else:
+        # a granular packing: atom_style sphere, line id type diameter density x y z
+        lines = ["tdem specimen for LAMMPS", "", f"{n} atoms", "1 atom types"] + box + ["Atoms # sphere", ""]
+        lines += [f"{k + 1} 1 {2 * r[k]:.17g} {density[k]:.17g} {x[k, 0]:.17g} {x[k, 1]:.17g} {x[k, 2]:.17g}"
+                  for k in range(n)]
     (work / "specimen.data").write_text("\n".join(lines) + "\n")
 
     ep, gp, rest_p, mu_p = spec["pp"]
@@ -264,23 +306,24 @@ def lammps_inputs(spec: dict, steps: int, sample: int, work: Path) -> Path:
         f"fix ends_{'xy'[int(axis)]} all wall/gran granular {contact(e_s, g_s, rest, mu)} "
         f"{'xy'[int(axis)]}plane {lo_m:.17g} {hi_m:.17g}\n"
         for axis, lo_m, hi_m, e_s, g_s, rest, mu in spec.get("end_planes", np.zeros((0, 7))))
+    bond_block = ("bond_style bpm/rotational overlay/pair yes smooth no break no\n" + "\n".join(bond_lines)
+                  if bonded else "")
     script = f"""# generated by benchmarks/lammps_side_by_side.py
 units si
 dimension 3
 boundary m m f
-atom_style bpm/sphere
+{'atom_style bpm/sphere' if bonded else 'atom_style sphere'}
 newton on off
 comm_modify vel yes cutoff {ghost:.6g}
 read_data specimen.data
-special_bonds lj/coul 1 1 1
+{'special_bonds lj/coul 1 1 1' if bonded else ''}
 pair_style granular
 pair_coeff * * {contact(ep, gp, rest_p, mu_p)}
-bond_style bpm/rotational overlay/pair yes smooth no break no
-{chr(10).join(bond_lines)}
+{bond_block}
 neighbor {skin:.6g} bin
 neigh_modify every 1 delay 0 check yes
 timestep {float(spec['dt']):.17g}
-fix integrate all nve/bpm/sphere
+fix integrate all {'nve/bpm/sphere' if bonded else 'nve/sphere'}
 fix bottom all wall/gran granular {contact(ew, gw, rest_w, mu_w)} zplane {float(spec['bottom_z']):.17g} NULL contacts
 variable dz equal {float(spec['top_vz']):.17g}*time
 region platen plane 0 0 {float(spec['top_z']):.17g} 0 0 -1 side in move NULL NULL v_dz units box
@@ -438,6 +481,9 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--quick", action="store_true", help="mini scene, fewer steps")
+    p.add_argument("--packing", type=int, default=None, metavar="N",
+                   help="instead of a stalk: the no-bond packing case of benchmarks/run.py with about N spheres "
+                        "(LAMMPS GRANULAR alone; default steps 1000)")
     p.add_argument("--scene", default=None, help="scene TOML (default scenes/orss_coarse.toml; --quick: orss_mini)")
     p.add_argument("--set", action="append", default=None, metavar="KEY=VALUE", help="extra scene override")
     p.add_argument("--steps", type=int, default=None, help="steps run by both codes (default 3000; --quick 400)")
@@ -453,8 +499,10 @@ def main(argv=None) -> int:
     p.add_argument("--tdem-worker", dest="worker_threads", type=int, default=None, help=argparse.SUPPRESS)
     p.add_argument("--export", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
+    if args.packing and args.worker_threads is None and (args.scene or args.set or args.quick):
+        raise SystemExit("--packing builds its own specimen; leave out --scene, --set and --quick")
     args.scene = args.scene or str(common.REPO / "scenes" / ("orss_mini.toml" if args.quick else "orss_coarse.toml"))
-    args.steps = args.steps or (400 if args.quick else 3000)
+    args.steps = args.steps or (400 if args.quick else (1000 if args.packing else 3000))
     args.sample = args.sample or 50
     if args.worker_threads is not None:
         return tdem_worker(args)
@@ -464,13 +512,15 @@ def main(argv=None) -> int:
     work = Path(args.workdir) if args.workdir else Path(tempfile.mkdtemp(prefix="tdem_lammps_"))
     work.mkdir(parents=True, exist_ok=True)
     report = {
-        "benchmark": "tdem vs LAMMPS BPM, same bonded specimen",
+        "benchmark": ("tdem vs LAMMPS GRANULAR, same packing (no bonds)" if args.packing
+                      else "tdem vs LAMMPS BPM, same bonded specimen"),
         "date_utc": started,
         "command": common.command_line(),
-        "scene": str(Path(args.scene).resolve().relative_to(common.REPO)) if Path(args.scene).resolve().is_relative_to(
-            common.REPO) else args.scene,
-        "scene_sha256": __import__("hashlib").sha256(Path(args.scene).read_bytes()).hexdigest()[:12],
-        "overrides_both": COMPARE_OVERRIDES + (args.set or []),
+        "scene": (f"benchmarks/run.py packing case, about {args.packing} spheres" if args.packing else
+                  str(Path(args.scene).resolve().relative_to(common.REPO)) if Path(args.scene).resolve().is_relative_to(
+                      common.REPO) else args.scene),
+        "scene_sha256": None if args.packing else __import__("hashlib").sha256(Path(args.scene).read_bytes()).hexdigest()[:12],
+        "overrides_both": (["rolling friction 0", "gravity 0"] if args.packing else COMPARE_OVERRIDES + (args.set or [])),
         "tdem_split_run": bool(args.split_run),
         "steps": args.steps,
         "sample_interval_steps": args.sample,
@@ -481,6 +531,8 @@ def main(argv=None) -> int:
     def run_tdem(threads: int, export: bool) -> dict:
         cmd = [sys.executable, str(Path(__file__).resolve()), "--tdem-worker", str(threads), "--workdir", str(work),
                "--scene", args.scene, "--steps", str(args.steps), "--sample", str(args.sample)]
+        if args.packing:
+            cmd += ["--packing", str(args.packing)]
         for s in args.set or []:
             cmd += ["--set", s]
         if args.split_run:

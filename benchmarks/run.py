@@ -43,10 +43,9 @@ CASE_STEPS = {"packing": (100, 40), "coarse": (200, 50), "paper": (100, 20)}
 WARMUP_STEPS = {"packing": (20, 10), "coarse": (50, 20), "paper": (20, 5)}
 
 
-def packing_scene(n_target: int, backend: str, threads, seed: int = 1, serial_below=None):
-    """A pre-compressed box of about n_target glass spheres (1 mm radius), top wall moving down."""
-    from tdem.scene.schema import (Interaction, Material, ParticleBody, Scene, SimulationConfig, Wall)
-
+def packing_geometry(n_target: int, seed: int = 1):
+    """(positions (n, 3) m, radii (n,) m, box side m) of the packing case: a jittered cubic lattice
+    of about n_target 1 mm spheres, 1 % closer than a diameter, in a box [0, side]^3."""
     side = max(2, int(round(n_target ** (1.0 / 3.0))))
     radius_m = 1.0e-3
     spacing_m = 0.99 * 2.0 * radius_m
@@ -55,8 +54,15 @@ def packing_scene(n_target: int, backend: str, threads, seed: int = 1, serial_be
     pos = (idx + 0.5) * spacing_m + rng.uniform(-0.002, 0.002, idx.shape) * radius_m
     radii = radius_m * rng.uniform(0.995, 1.005, len(pos))
     # walls half a spacing from the outer layer: they overlap it half as much as neighbours overlap
+    return pos, radii, side * spacing_m
+
+
+def packing_scene(n_target: int, backend: str, threads, seed: int = 1, serial_below=None):
+    """A pre-compressed box of about n_target glass spheres (1 mm radius), top wall moving down."""
+    from tdem.scene.schema import (Interaction, Material, ParticleBody, Scene, SimulationConfig, Wall)
+
+    pos, radii, hi = packing_geometry(n_target, seed)
     lo = 0.0
-    hi = side * spacing_m
     glass = Material("glass", 2500.0, 0.2, 2.0e10)
     steel = Material("steel", 7850.0, 0.3, 7.94e10)
     walls = (

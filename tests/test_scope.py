@@ -19,7 +19,7 @@ ti.init(arch=ti.cpu, cpu_max_num_threads=2, default_fp=ti.f64, log_level=ti.WARN
 from tdem.engine import scope
 from tdem.engine.stepper import WORKER_STRIDE
 
-N, LOOPS, SLOW = 1000, 3, int(sys.argv[1])
+N, LOOPS, SLOW = 1000, 5, int(sys.argv[1])
 
 @ti.data_oriented
 class Fields:
@@ -47,10 +47,11 @@ def body(s: ti.template(), i: ti.i32, worker: ti.i32):
     loop = s.loop[worker]
     ti.atomic_add(s.visits[loop, i], 1)
     s.by[loop, i] = worker
-    if i < SLOW:
-        # the first particles of worker 0's share cost far more than the rest
+    if worker == 0 and i < SLOW:
+        # worker 0 is slow on the first particles of its share (the chunk it claims first), as if
+        # its core were taken by another job: about 0.1 s per loop
         x = 1.0 + i
-        for _ in range(200000):
+        for _ in range(500000):
             x = x * 0.999999 + 1e-6
         s.sink[i] = x
 
@@ -94,17 +95,17 @@ CUT = 8 * 64
 
 
 def test_every_index_once_and_a_slow_share_is_taken_over(tmp_path):
-    visits, by = _hand_out(tmp_path, slow=200)
+    visits, by = _hand_out(tmp_path, slow=64)
     # every particle of every loop is visited exactly once, whoever visits it
     assert (visits == 1).all()
     for row in by:
         # each share is its owner's from the front and at most one thief's from the back
         own, other = _runs_per_share(row, CUT)
         assert own in ([0], [0, 1], [1]) and other in ([1], [1, 0], [0])
-    # worker 0's share starts with 200 slow particles: once worker 1 is through its own share
-    # it takes chunks from the back of worker 0's (in a loop where both threads were running:
-    # the first loop may be over before the pool's second thread is awake)
-    assert any((row[:CUT] == 1).any() and row[0] == 0 for row in by)
+    # while worker 0 is held on its first chunk, worker 1 goes through its own share and then
+    # takes worker 0's chunks from the back (in the loops where both threads got a core: on a
+    # loaded machine a loop may be over before the other thread runs at all)
+    assert sum(bool((row[:CUT] == 1).any()) for row in by) >= 2
 
 
 def test_without_a_slow_worker_each_share_is_split_at_most_once(tmp_path):
