@@ -179,6 +179,91 @@ def test_null_adds_nothing(rng_seed):
     assert rep["null_gate"]["threshold_delta_chi2"] > 0
 
 
+def test_null_adds_nothing_in_independent_repeats():
+    # issue 15: with nothing planted the loop adds nothing in at least 19 of 20 datasets.
+    # Eleven repeats of the whole experiment, docs/loop_cases/analytic_cases.py's datasets 0-10
+    # with --vary-model-seeds (new specimens, diameters, noise and the model's own 6 centre seeds
+    # each; catalogue levels, 60 replicates); all 20 are the slower check in docs/loop.md. With
+    # the Gaussian null, the (1 - alpha) quantile and the fits' relative Jacobian step, datasets
+    # 4 and 10 of these added diameter_scaling; now only 4 does (its gain has null p 0.033)
+    added = []
+    for k in range(11):
+        specs = specimens(seeds=range(11 + 6 * k, 17 + 6 * k), rng_seed=100 + k)
+        model_seeds = tuple(s + 1000 + 20 * k for s in range(1, 7))
+        rep = run(specs, levels={}, null_replicates=60, seeds=model_seeds).report
+        if rep["effect"] is not None:
+            added.append((k, rep["effect"]))
+    assert len(added) <= 1, added
+
+
+def _base_stage(specs, **kw):
+    """The loop's stages up to the base fit: (measured set, design, base stage)."""
+    cfg = config(**kw)
+    stop_mm, geo, drop = lp.loop_scene(cfg.scene_path, cfg.base_overrides)
+    meas = lp.prepare_measured(cfg, specs, stop_mm, geo, drop, lambda *a: None)
+    des = lp.simulate_design(cfg, geo, meas.data.grid_mm, *meas.mean_rupture(), lambda *a: None)
+    return meas, des, lp.fit_base(cfg, meas, des, lambda *a: None)
+
+
+def test_a_refit_started_where_a_candidate_is_absent_leaves_the_bound():
+    # the null's refits start each candidate at its absent value, compliance 0 at the lower
+    # bound. scipy's diff_step is relative to |u|: there its step was 1e-13 of the range, the
+    # Jacobian column 0, and the refit never moved, so the null's frame-compliance gain was
+    # always 0 and its threshold too low wherever frame compliance would have gained most
+    from tdem.loop.fit import Model, fit_model
+
+    meas, des, bs = _base_stage(specimens(chain=[(fx.FrameCompliance(), {"k_frame_N_per_mm": 1 / 0.3})]))
+    frame = next(c for c in des.candidates if c.name == "frame_compliance")
+    model = Model(des.surrogate, des.base, frame, trigger_N=meas.trigger_N)
+    full = fit_model(model, bs.objective)                 # the start grid
+    from_absent = fit_model(model, bs.objective, starts=[{**bs.fit.values, "compliance_mm_per_N": 0.0}],
+                            light=True)
+    gain_full, gain_absent = bs.fit.chi2 - full.chi2, bs.fit.chi2 - from_absent.chi2
+    assert gain_full > 20
+    assert gain_absent == pytest.approx(gain_full, rel=0.02), (gain_absent, gain_full)
+    assert from_absent.values["compliance_mm_per_N"] == pytest.approx(full.values["compliance_mm_per_N"], rel=0.05)
+
+
+def test_null_replicates_have_the_pooled_scatter_and_their_own_sigma():
+    from tdem.loop import gate
+    from tdem.loop.curves import bin_means
+
+    meas, _, bs = _base_stage(specimens())
+    obj = bs.objective
+    n_fit, n_seed = len(obj.fit_idx), obj.n_seed
+    reps = gate.replicate_objectives(obj, bs.fit.curve, 4000, np.random.default_rng(1))
+    truth = bin_means(bs.fit.curve[None, :], obj.n_bins)[0]
+    dev = np.array([o.y_fit for o in reps]) - truth
+    # independent: the pooled unbiased variance of the specimens about their mean and the
+    # centre seeds about theirs (unsmoothed, no floor), over n_fit specimens and n_seed seeds
+    y = bin_means(meas.data.on_grid, obj.n_bins)
+    c = bin_means(bs.centre_runs, obj.n_bins)
+    pooled = (((y - y.mean(0)) ** 2).sum(0) + ((c - c.mean(0)) ** 2).sum(0)) / (len(y) + len(c) - 2)
+    ratio = dev.var(0).sum() / (pooled.sum() * (1 / n_fit + 1 / n_seed))
+    assert ratio == pytest.approx(1.0, abs=0.05), ratio     # without the sqrt(N / dof): 0.83
+    assert np.all(np.abs(dev.mean(0)) < 4 * dev.std(0) / np.sqrt(len(reps)) + 1e-12)
+    # each replicate's sigma comes from its own draws (it varies), the observed one on average
+    s2 = np.array([o.s2 for o in reps])
+    above = obj.s2 > 2 * obj.s2_floor            # where the floor does not decide
+    assert above.sum() >= 3
+    assert np.all(s2.std(0)[above] > 0.1 * obj.s2[above])
+    np.testing.assert_allclose(s2.mean(0)[above], obj.s2[above], rtol=0.1)
+    np.testing.assert_allclose(reps[0].sig_fit, np.sqrt(reps[0].s2 * (1 / n_fit + 1 / n_seed)))
+
+
+@pytest.mark.parametrize("n_rep", [19, 20, 39, 60, 200])
+@pytest.mark.parametrize("alpha", [0.01, 0.05, 0.1])
+def test_null_threshold_is_the_exact_monte_carlo_test(n_rep, alpha):
+    # a gain passes exactly when its p-value (the observation counted, _p_value) is <= alpha; the
+    # (1 - alpha) quantile it replaces passed gains with p up to alpha + 1/n (0.066 at 0.05 and 60)
+    from tdem.loop import gate
+
+    null = np.random.default_rng(n_rep).exponential(3.0, n_rep)
+    thr = gate.null_threshold(null, alpha)
+    for g in np.concatenate([null, null + 1e-9, null - 1e-9, [0.0, 1e3]]):
+        assert (g > thr) == (gate._p_value(null, g) <= alpha + 1e-12), (g, thr)
+
+
 # --------------------------------------------------------------------------- planted effects
 
 def test_planted_frame_compliance_is_named_and_covered():

@@ -51,7 +51,7 @@ def dataset(k, kw):
     return t.specimens(seeds=seeds, rng_seed=100 + k, **kw)
 
 
-OPTIONS = {"levels": {}, "seeds": (1, 2, 3, 4, 5, 6), "vary_model_seeds": False}
+OPTIONS = {"levels": {}, "seeds": (1, 2, 3, 4, 5, 6), "vary_model_seeds": False, "alpha": 0.05}
 
 
 def run(specs, B, k=0):
@@ -62,7 +62,7 @@ def run(specs, B, k=0):
     seeds = OPTIONS["seeds"]
     if OPTIONS["vary_model_seeds"]:
         seeds = tuple(s + 1000 + 20 * k for s in seeds)
-    cfg = t.config(null_replicates=B, levels=OPTIONS["levels"], seeds=seeds)
+    cfg = t.config(null_replicates=B, levels=OPTIONS["levels"], seeds=seeds, alpha=OPTIONS["alpha"])
     return lp.run_loop(cfg, specs, log=lambda *a: None).report
 
 
@@ -89,9 +89,10 @@ def main():
                     help="give each dataset's model its own centre seeds (independent repeats)")
     ap.add_argument("--test-levels", action="store_true",
                     help="the tests' fewer design levels instead of the catalogue's")
+    ap.add_argument("--alpha", type=float, default=0.05, help="significance level of the null gate")
     a = ap.parse_args()
     OPTIONS.update(levels=t.LEVELS if a.test_levels else {}, seeds=tuple(range(1, a.model_seeds + 1)),
-                   vary_model_seeds=a.vary_model_seeds)
+                   vary_model_seeds=a.vary_model_seeds, alpha=a.alpha)
     t0 = time.perf_counter()
     print("| planted | named (dataset 0) | size, 95 % interval (dataset 0) | named right / covered over datasets |")
     print("| --- | --- | --- | --- |")
@@ -99,9 +100,11 @@ def main():
         if a.only and not label.startswith(a.only):
             continue
         n = a.null if truth_name is None and label == "nothing" else (a.coverage if truth else 1)
-        named, covered, first, false = 0, 0, None, []
+        named, covered, first, false, best_p = 0, 0, None, [], []
         for k in range(n):
             rep = run(dataset(k, kw), a.replicates, k)
+            top = max(rep["candidates"], key=lambda c: c["delta_chi2"])
+            best_p.append(f"{k}: {rep['effect'] or '-'} (best {top['name']} p {top['null_p_value']:.2g})")
             if first is None:
                 first = describe(rep)
             if truth_name is None and label == "nothing":
@@ -120,6 +123,8 @@ def main():
         else:
             tally = "-"
         print(f"| {label} | {first[0]} | {first[1]} | {tally} |", flush=True)
+        print("    per dataset, effect added and the largest gain's null p: " + "; ".join(best_p), file=sys.stderr,
+              flush=True)
     print(f"\n{time.perf_counter() - t0:.0f} s")
 
 

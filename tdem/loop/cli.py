@@ -58,7 +58,7 @@ def register(subparsers) -> None:
                    help="measured specimen geometry: CSV/TSV with columns specimen, diameter (mm); "
                         "each curve is scaled to the model's diameter and diameter_scaling is not fitted")
     p.add_argument("--null-replicates", type=int, metavar="N",
-                   help=f"parametric-bootstrap replicates of the null gate and the intervals "
+                   help=f"bootstrap replicates of the null gate and the intervals "
                         f"(default {_default('null_replicates')})")
     p.add_argument("--workers", type=int, metavar="N",
                    help=f"parallel simulations (default {_default('workers')})")

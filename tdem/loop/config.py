@@ -39,7 +39,7 @@ LOOP_FILE_KEYS = {
     "alpha": "significance level before Bonferroni",
     "n_bins": "displacement bins of the residual statistic",
     "n_grid": "points of the surrogate's displacement grid",
-    "null_replicates": "parametric-bootstrap replicates of the null gate and the intervals",
+    "null_replicates": "bootstrap replicates of the null gate and the intervals",
     "trigger": "first-contact force for data and model, e.g. '0.05 N' (default: 2 % of the mean peak)",
     "geometry": "CSV/TSV of measured specimen geometry (columns specimen, diameter in mm), used, not fitted",
 }
@@ -67,7 +67,7 @@ class LoopConfig:
     verify_runs: int = 1                            # simulations of the fitted models (seeds[:N])
     cross_validate: bool = True                     # leave-one-out gate (needs >= 3 specimens)
     trigger_N: Optional[float] = None               # first-contact force for data and model (None: 2 % of the mean peak)
-    null_replicates: int = 200                      # parametric-bootstrap replicates of the null gate
+    null_replicates: int = 200                      # bootstrap replicates of the null gate
     null_seed: int = 0                              # their random numbers (the loop is reproducible)
     verify_gate: bool = True                        # the simulated check must confirm the effect
     # what turns a run spec into a run (tdem.runs.executor.Runner); None: real simulations.

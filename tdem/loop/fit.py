@@ -111,6 +111,16 @@ class Fit:
     at_bound: List[str] = field(default_factory=list)            # parameters fitted to a bound
 
 
+def pooled_variance(specimen_dev: np.ndarray, seed_dev: np.ndarray, floor: float) -> np.ndarray:
+    """s_b^2 per bin: the pooled variance of the specimens about their mean and of the centre
+    seeds about theirs (both measure the scatter between nominally equal stalks), smoothed
+    over neighbouring bins and floored. Rows are deviation vectors in bins."""
+    ss = (specimen_dev ** 2).sum(0) + (seed_dev ** 2).sum(0)
+    s2 = ss / max(1, specimen_dev.shape[0] - 1 + seed_dev.shape[0] - 1)
+    s2 = np.convolve(np.pad(s2, 1, mode="edge"), np.ones(3) / 3, mode="valid")
+    return np.maximum(s2, floor)
+
+
 class Objective:
     def __init__(self, data: CurveSet, fit_idx, hold_idx, surrogate: CurveSurrogate, n_bins: int,
                  centre_runs: Optional[np.ndarray] = None):
@@ -118,22 +128,31 @@ class Objective:
         y = bin_means(data.on_grid, n_bins)
         # the centre seeds as the data are compared: zeroed at first contact where the loop does
         c = bin_means(surrogate.centre_runs if centre_runs is None else centre_runs, n_bins)
-        self.deviations = np.concatenate([y - y.mean(0), c - c.mean(0)])   # for the null bootstrap
+        # each specimen's and centre seed's deviation from its group's mean: the scatter, and
+        # what the null's replicates are drawn from (tdem.loop.gate.replicate_objectives)
+        self.specimen_deviations = y - y.mean(0)
+        self.seed_deviations = c - c.mean(0)
         self.dof = max(1, y.shape[0] - 1 + c.shape[0] - 1)
-        n_spec, n_seed = y.shape[0], c.shape[0]
-        ss = ((y - y.mean(0)) ** 2).sum(0) + ((c - c.mean(0)) ** 2).sum(0)
-        dof = max(1, n_spec - 1 + n_seed - 1)
-        s2 = ss / dof
-        s2 = np.convolve(np.pad(s2, 1, mode="edge"), np.ones(3) / 3, mode="valid")
-        floor = (0.02 * float(np.nanmax(y.mean(0)))) ** 2
-        self.s2 = np.maximum(s2, floor)
-        self.n_seed = n_seed
+        self.s2_floor = (0.02 * float(np.nanmax(y.mean(0)))) ** 2
+        self.n_seed = c.shape[0]
         self.fit_idx, self.hold_idx = list(fit_idx), list(hold_idx)
         self.y_fit = y[self.fit_idx].mean(0)
-        self.sig_fit = np.sqrt(self.s2 * (1.0 / len(self.fit_idx) + 1.0 / n_seed))
         if self.hold_idx:
             self.y_hold = y[self.hold_idx].mean(0)
-            self.sig_hold = np.sqrt(self.s2 * (1.0 / len(self.hold_idx) + 1.0 / n_seed))
+        self._set_scatter(pooled_variance(self.specimen_deviations, self.seed_deviations, self.s2_floor))
+
+    def _set_scatter(self, s2: np.ndarray):
+        self.s2 = s2
+        self.sig_fit = np.sqrt(s2 * (1.0 / len(self.fit_idx) + 1.0 / self.n_seed))
+        if self.hold_idx:
+            self.sig_hold = np.sqrt(s2 * (1.0 / len(self.hold_idx) + 1.0 / self.n_seed))
+
+    def replicate(self, y_fit: np.ndarray, s2: np.ndarray) -> "Objective":
+        """A copy that compares with another fit-set mean, standardised by another scatter
+        s_b^2 (a bootstrap replicate's, tdem.loop.gate.replicate_objectives)."""
+        o = with_fit_mean(self, y_fit)
+        o._set_scatter(np.asarray(s2, float))
+        return o
 
     def residual(self, curve, holdout=False) -> np.ndarray:
         b = bin_means(curve[None, :], self.n_bins)[0]
@@ -151,6 +170,39 @@ def with_fit_mean(obj: Objective, y_fit: np.ndarray) -> Objective:
     o = copy.copy(obj)
     o.y_fit = np.asarray(y_fit, float)
     return o
+
+
+FD_STEP = 1e-3   # finite-difference step of the fits' Jacobian, a fraction of each parameter's range
+
+
+def _with_unit_box_jacobian(res):
+    """``res`` and its forward-difference Jacobian on the unit box, with an absolute step of
+    FD_STEP of the range (inward at the upper bound), for ``least_squares(fun, jac=jac)``.
+
+    scipy's ``diff_step`` is a step *relative to |u|*: at u = 0, where a candidate such as
+    frame compliance or a seating toe is absent, its step is ~1e-13 of the range, the curve
+    does not change, the column is zero and the fit never leaves the bound. The null gate's
+    refits start there, so their frame-compliance and toe gains were always 0.
+    """
+    last = {}                        # the latest residual: least_squares asks for jac(u) after fun(u)
+
+    def fun(u):
+        last.clear()
+        last[u.tobytes()] = r = res(u)
+        return r
+
+    def jac(u):
+        r0 = last.get(u.tobytes())
+        r0 = res(u) if r0 is None else r0
+        J = np.empty((r0.size, u.size))
+        for i in range(u.size):
+            h = FD_STEP if u[i] + FD_STEP <= 1.0 else -FD_STEP
+            v = u.copy()
+            v[i] += h
+            J[:, i] = (res(v) - r0) / h
+        return J
+
+    return fun, jac
 
 
 def fit_model(model: Model, obj: Objective, starts: Optional[Sequence[Mapping[str, float]]] = None,
@@ -182,7 +234,8 @@ def fit_model(model: Model, obj: Objective, starts: Optional[Sequence[Mapping[st
     for s in starts:
         if k == 0:
             break
-        r = optimize.least_squares(res, np.array(s, float), bounds=(0.0, 1.0), diff_step=1e-3,
+        fun, jac = _with_unit_box_jacobian(res)
+        r = optimize.least_squares(fun, np.array(s, float), jac=jac, bounds=(0.0, 1.0),
                                    x_scale=1.0, max_nfev=60 if light else 200)
         if best is None or r.cost < best.cost:
             best = r

@@ -1,6 +1,6 @@
 """The null, by simulation: the gate a candidate must pass and the parameters' intervals.
 
-Replicates of the fitted model (parametric bootstrap, :func:`replicate_means`)
+Replicates of the fitted model (a bootstrap of the curves, :func:`replicate_objectives`)
 calibrate the chi^2 improvement a candidate must beat, test whether a
 residual is structured, and give each fitted parameter its interval.
 """
@@ -15,7 +15,7 @@ from scipy import stats
 
 from tdem.loop import catalogue as cat
 from tdem.loop.curves import bin_means
-from tdem.loop.fit import AIC_TIE, Fit, Model, Objective, adequate, cv_chi2, fit_model, with_fit_mean
+from tdem.loop.fit import AIC_TIE, Fit, Model, Objective, adequate, cv_chi2, fit_model, pooled_variance
 
 if TYPE_CHECKING:
     from tdem.loop.loop import BaseStage, Design
@@ -24,36 +24,45 @@ NOT_EXPLAINED = "no catalogue effect explains the residual"
 WITHIN_NULL = "the residual is within its null"
 
 
-def replicate_means(obj: Objective, curve: np.ndarray, n_rep: int, rng: np.random.Generator) -> np.ndarray:
-    """Fit-set means the loop would see if ``curve`` were the truth (parametric bootstrap).
+def replicate_objectives(obj: Objective, curve: np.ndarray, n_rep: int,
+                         rng: np.random.Generator) -> List[Objective]:
+    """The objectives the loop would see if ``curve`` were the truth (a bootstrap of the curves).
 
-    A replicate's fit-set mean differs from the model's surrogate mean by the
-    specimens' scatter over n_fit specimens *and* the error of the model's
-    own mean over n_seed centre packings: both share the scatter between
-    nominally equal stalks, estimated from the pooled deviations of the
-    specimens about their mean and of the centre seeds about theirs. A
-    replicate is ``curve`` (in bins) plus sqrt(1/n_fit + 1/n_seed) x a
-    Gaussian draw with the pooled covariance (random combinations of the
-    pooled deviation vectors), so it keeps the deviations' correlation
-    along the curve. The model-mean term is why the gate sees an error that
-    every leave-one-out fold shares.
+    A replicate draws as many specimens and centre seeds as there are: each is the truth
+    plus one whole observed deviation vector (a specimen's or a centre seed's, about its
+    group's mean, from the pooled set: both measure the scatter between nominally equal
+    stalks), drawn with replacement. The pool is inflated by sqrt(N / dof), so that a draw's
+    variance is the unbiased pooled s_b^2. The replicate's fit-set mean is the truth plus the
+    drawn fit specimens' mean deviation minus the drawn seeds' (the model mean's own error,
+    which every leave-one-out fold shares), and its sigma_b is recomputed from its own draws,
+    as the loop's is from the data.
+
+    Whole vectors, not Gaussian combinations of them: much of the scatter is where a sharp
+    rupture drop falls, and a drawn specimen's drop is one that happened. Sigma from the
+    draws: the observed chi^2 divides by a variance estimated from a dozen curves; a null
+    that treats it as known is too narrow.
     """
     b = bin_means(np.asarray(curve, float)[None, :], obj.n_bins)[0]
-    dev = np.nan_to_num(obj.deviations)
-    scale = math.sqrt(1.0 / len(obj.fit_idx) + 1.0 / obj.n_seed) / math.sqrt(obj.dof)
-    z = rng.standard_normal((n_rep, dev.shape[0]))
-    return b[None, :] + scale * (z @ dev)
+    pool = np.nan_to_num(np.concatenate([obj.specimen_deviations, obj.seed_deviations]))
+    pool = pool * math.sqrt(pool.shape[0] / obj.dof)
+    n_spec, n_seed = obj.specimen_deviations.shape[0], obj.n_seed
+    out = []
+    for _ in range(n_rep):
+        specimens = pool[rng.integers(0, pool.shape[0], n_spec)]
+        seeds = pool[rng.integers(0, pool.shape[0], n_seed)]
+        y_fit = b + specimens[obj.fit_idx].mean(0) - seeds.mean(0)
+        s2 = pooled_variance(specimens - specimens.mean(0), seeds - seeds.mean(0), obj.s2_floor)
+        out.append(obj.replicate(y_fit, s2))
+    return out
 
 
 def null_improvements(obj: Objective, truth: Model, truth_fit: Fit, alternatives: Sequence[Model],
                       n_rep: int, rng: np.random.Generator) -> Tuple[np.ndarray, np.ndarray]:
     """Under ``truth`` (fitted as ``truth_fit``): its refitted chi2 and each alternative's
     chi2 improvement over it, for ``n_rep`` replicates: arrays (n_rep,), (n_rep, n_alt)."""
-    ys = replicate_means(obj, truth_fit.curve, n_rep, rng)
     chi_t = np.empty(n_rep)
     gains = np.empty((n_rep, len(alternatives)))
-    for r in range(n_rep):
-        o = with_fit_mean(obj, ys[r])
+    for r, o in enumerate(replicate_objectives(obj, truth_fit.curve, n_rep, rng)):
         ft = fit_model(truth, o, starts=[truth_fit.values], light=True)
         chi_t[r] = ft.chi2
         for j, alt in enumerate(alternatives):
@@ -74,10 +83,9 @@ def bootstrap_parameters(obj: Objective, model: Model, fit: Fit, n_rep: int, rng
     2 x est - q_lo] of the refitted values (corrects a bias the replicates
     show), clipped to the bounds.
     """
-    ys = replicate_means(obj, fit.curve, n_rep, rng)
     vals = {p.name: [] for p in model.params}
-    for r in range(n_rep):
-        f = fit_model(model, with_fit_mean(obj, ys[r]), starts=[fit.values], light=True)
+    for o in replicate_objectives(obj, fit.curve, n_rep, rng):
+        f = fit_model(model, o, starts=[fit.values], light=True)
         for k, v in f.values.items():
             vals[k].append(v)
     out = {}
@@ -97,13 +105,22 @@ def _p_value(null: np.ndarray, observed: float) -> float:
     return float((1 + np.sum(null >= observed)) / (1 + null.size))
 
 
+def null_threshold(null: np.ndarray, alpha: float) -> float:
+    """The improvement to beat at level alpha: a larger one has :func:`_p_value` <= alpha
+    (the Monte Carlo test, exact for any number of replicates). The (1 - alpha) quantile
+    let alpha x n replicates lie above a passing gain, a p-value up to alpha + 1/n (0.066 at
+    alpha 0.05 with 60 replicates). With fewer than 1 / alpha - 1 replicates nothing passes."""
+    allowed = math.floor(alpha * (null.size + 1) + 1e-9) - 1     # null values a passing gain may not reach
+    return float(np.sort(null)[::-1][allowed]) if allowed >= 0 else math.inf
+
+
 # --------------------------------------------------------------------------- the gate
 
 @dataclass
 class NullGate:
     """Stage 5's output: the improvement a candidate must beat, from replicates of the base fit."""
 
-    threshold: float            # the (1 - alpha) point of the best improvement on the null
+    threshold: float            # the improvement to beat: null p <= alpha against the best improvement on the null
     null_max: np.ndarray        # per replicate, the largest improvement any candidate finds
     p_structured: float         # is the base fit's residual structured against its own null?
 
@@ -116,11 +133,11 @@ def null_gate(obj: Objective, base_model: Model, base_fit: Fit, alternatives: Se
     the error that all folds share."""
     null_chi, null_gains = null_improvements(obj, base_model, base_fit, alternatives, n_rep, rng)
     null_max = null_gains.max(axis=1) if alternatives else np.zeros(n_rep)
-    threshold = float(np.quantile(null_max, 1.0 - alpha)) if alternatives else math.inf
+    threshold = null_threshold(null_max, alpha) if alternatives else math.inf
     p_structured = _p_value(null_chi, base_fit.chi2)
     log(f"null gate: {n_rep} replicates of the fitted base model; a candidate must improve "
-        f"chi2 by more than {threshold:.2f} (the {100 * (1 - alpha):.0f} % point of the best "
-        f"improvement on the null); base residual structure p = {p_structured:.3g}")
+        f"chi2 by more than {threshold:.2f} (null p <= {alpha:g} against the best improvement "
+        f"on the null); base residual structure p = {p_structured:.3g}")
     return NullGate(threshold, null_max, p_structured)
 
 
@@ -281,7 +298,7 @@ def _second_effect(cfg, obj: Objective, single: Tuple[Model, Fit], alt: Sequence
     the winner's null gate, AIC, and the held-out specimens (cross-validated where the first
     was). ``leftover`` gets the try and the verdict."""
     model, final = single
-    thr2 = float(np.quantile(gains_w.max(axis=1), 1.0 - cfg.alpha))
+    thr2 = null_threshold(gains_w.max(axis=1), cfg.alpha)
     tries = []
     for m2, c in zip(alt, rest):
         f2 = fit_model(m2, obj)

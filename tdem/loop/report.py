@@ -253,7 +253,7 @@ def _md_null_gate(rep: dict) -> List[str]:
     ng = rep.get("null_gate")
     if not ng:
         return []
-    return [f"Null gate: {ng['replicates']} parametric-bootstrap replicates of the fitted base model "
+    return [f"Null gate: {ng['replicates']} bootstrap replicates of the fitted base model "
             f"(specimen scatter over {ng['fit_specimens']} specimens and the model mean's error over "
             f"{ng['centre_seeds']} centre packings); chi2 gain needed: {ng['threshold_delta_chi2']:.2f}. "
             f"The model mean's error is {ng['model_mean_error_over_data_mean_error']:.2f} x the data "
