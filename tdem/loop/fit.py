@@ -61,7 +61,7 @@ class Model:
         grid = self.surrogate.grid_mm
         if not chain and self.trigger_N is None:
             return grid, f
-        d, f2 = recorded(*apply_chain(grid, f, chain)) if chain else (grid, f)
+        d, f2 = recorded(*apply_chain(*refined_start(grid, f), chain)) if chain else (grid, f)
         if self.trigger_N is not None:
             d, f2 = zeroed_coarse(d, f2, self.trigger_N)
         keep = d <= grid[-1] + 1e-9
@@ -97,6 +97,29 @@ class Model:
         if d.size < 2 or np.any(np.diff(d) < 0):
             return curve_on_grid(d, f, self.surrogate.grid_mm)
         return np.interp(self.surrogate.grid_mm, d, f, left=np.nan, right=np.nan)
+
+
+CHAIN_REFINE_INTERVALS = 12   # grid intervals from the origin resampled before a chain maps them
+CHAIN_REFINE_FACTOR = 8       # samples per such interval
+
+
+def refined_start(grid: np.ndarray, f: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """The model curve from the origin (0 mm, 0 N) with its first CHAIN_REFINE_INTERVALS grid
+    intervals resampled CHAIN_REFINE_FACTOR times finer (linear in the simulated displacement),
+    for a measuring chain to map.
+
+    A seating toe maps simulated displacement s to sqrt(2 d_toe s) below d_toe / 2: on the
+    grid's own samples (0.084 mm apart on the mini scene) a 0.6 mm toe's quadratic start is
+    three chords, the first from 0 to 0.32 mm, and the trigger zero interpolated on that
+    chord lies early. The model's toe curve then sat right of the same toe applied to the
+    measured samples, and the fit made up for it with a smaller toe (model packings as their
+    own specimens with a 0.6 mm toe, no scatter or noise: 0.48 mm fitted with 6 centre seeds,
+    0.53 mm with 3). The samples stay fewer than the binning threshold of the trigger rule.
+    """
+    k = min(CHAIN_REFINE_INTERVALS, grid.size - 1)
+    fine = np.linspace(0.0, grid[k], k * CHAIN_REFINE_FACTOR + 1)
+    f0 = np.interp(fine, np.concatenate([[0.0], grid[:k + 1]]), np.concatenate([[0.0], f[:k + 1]]))
+    return np.concatenate([fine, grid[k + 1:]]), np.concatenate([f0, f[k + 1:]])
 
 
 @dataclass
