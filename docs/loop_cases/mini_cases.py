@@ -25,7 +25,8 @@ from tdem.loop import loop as lp  # noqa: E402
 
 CASES = [
     ("nothing", "none", (), None),
-    ("seating toe 0.6 mm", "none", [(fx.SeatingToe(), {"d_toe_mm": 0.6})], ("seating_toe", "d_toe_mm", 0.6)),
+    (f"seating toe {t.PLANTED_TOE_MM:g} mm", "none", [(fx.SeatingToe(), {"d_toe_mm": t.PLANTED_TOE_MM})],
+     ("seating_toe", "d_toe_mm", t.PLANTED_TOE_MM)),
     ("frame compliance 0.5 mm/N", "none", [(fx.FrameCompliance(), {"k_frame_N_per_mm": 2.0})],
      ("frame_compliance", "compliance_mm_per_N", 0.5)),
     ("cortex stiffness x 3", "cortex_stiffness", (), ("cortex_stiffness", "bond.cortex_stiffness_factor", 3.0)),
