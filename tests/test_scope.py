@@ -94,14 +94,18 @@ def _runs_per_share(row, cut):
 CUT = 8 * 64
 
 
-def test_every_index_once_and_a_slow_share_is_taken_over(tmp_path):
-    visits, by = _hand_out(tmp_path, slow=64)
+def _assert_each_index_once_and_shares_split_once(visits, by):
     # every particle of every loop is visited exactly once, whoever visits it
     assert (visits == 1).all()
     for row in by:
         # each share is its owner's from the front and at most one thief's from the back
         own, other = _runs_per_share(row, CUT)
         assert own in ([0], [0, 1], [1]) and other in ([1], [1, 0], [0])
+
+
+def test_every_index_once_and_a_slow_share_is_taken_over(tmp_path):
+    visits, by = _hand_out(tmp_path, slow=64)
+    _assert_each_index_once_and_shares_split_once(visits, by)
     # while worker 0 is held on its first chunk, worker 1 goes through its own share and then
     # takes worker 0's chunks from the back (in the loops where both threads got a core: on a
     # loaded machine a loop may be over before the other thread runs at all)
@@ -110,7 +114,4 @@ def test_every_index_once_and_a_slow_share_is_taken_over(tmp_path):
 
 def test_without_a_slow_worker_each_share_is_split_at_most_once(tmp_path):
     visits, by = _hand_out(tmp_path, slow=0)
-    assert (visits == 1).all()
-    for row in by:
-        own, other = _runs_per_share(row, CUT)
-        assert own in ([0], [0, 1], [1]) and other in ([1], [1, 0], [0])
+    _assert_each_index_once_and_shares_split_once(visits, by)
