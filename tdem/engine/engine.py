@@ -240,7 +240,6 @@ class Engine:
         d = pos[j] - pos[i]
         s.b_i.from_numpy(padded(i, np.int32))
         s.b_j.from_numpy(padded(j, np.int32))
-        s.b_rb.from_numpy(padded(column("disk_radius_m"), f))
         mass = self.read("m").astype(float)
         constants = bond_constants({key: column(key) for key in params[0]}, np.linalg.norm(d, axis=1),
                                    mass[i], mass[j])

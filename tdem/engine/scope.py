@@ -108,14 +108,6 @@ def wall_span(s: ti.template(), k: ti.i32, mode: ti.template()):
 
 
 @ti.func
-def bond_span(s: ti.template(), k: ti.i32, mode: ti.template()):
-    lo, hi = 0, s.n_bonds[None]
-    if ti.static(mode == SOLO):
-        lo, hi = s.bond_lo[k], s.bond_hi[k]
-    return _split(s, lo, hi, k, mode)
-
-
-@ti.func
 def rebuild_gate(s: ti.template(), k: ti.i32, mode: ti.template()) -> ti.i32:
     """1 when the scope has a replica that rebuilds its tables this step, else 0.
 

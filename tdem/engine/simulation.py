@@ -299,7 +299,7 @@ class Simulation:
             shear_ratio=self._read_bonds("b_tau_ratio").astype(float),
             break_time_s=self._read_bonds("b_time").astype(float),
             break_mode=state.astype(np.int8),
-            disk_radius_m=self._read_bonds("b_rb").astype(float),
+            disk_radius_m=self._read_bonds("b_const")[:, bond_law.BC["disk_radius_m"]].astype(float),
             separation_ratio=self._read_bonds("b_sep_ratio").astype(float),
             separation_failure=self.model.break_on_separation,
         )

@@ -129,7 +129,6 @@ class State:
         self.bond_hi = ti.field(ti.i32, self.R)
         self.b_i = ti.field(ti.i32, B)
         self.b_j = ti.field(ti.i32, B)
-        self.b_rb = ti.field(float, B)                 # disk radius (read back for the bond table)
         # the per-bond constants of the law, bond_law.BOND_CONSTANTS, side by side
         self.b_const = ti.Vector.field(len(BOND_CONSTANTS), float, B)
         self.b_sep_ratio = ti.field(float, B)          # (distance - len0) / (separation distance - len0)
