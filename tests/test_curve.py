@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
+from tdem.measure import curve
 from tdem.measure.curve import find_rupture, find_yield, initial_stiffness, nrmse, post_peak_drop, resample
 
 
@@ -205,3 +206,44 @@ def test_yield_point_survives_noise_and_is_absent_where_the_slope_stays_high():
     assert find_yield(d, 10 * d + d ** 2) is None
     # a window that runs past the end of the curve does not decide
     assert find_yield(d[d <= 2.1], f[d <= 2.1]) is None
+
+
+# --------------------------------------------------------------------------- first contact
+
+def _plateau_curve(d):
+    # pre-contact travel to 0.5 mm, a rise of 0.3 N/mm to a 0.035 N plateau (a stalk's first
+    # contacts, about twice the trigger) with a dip to 0.030 N between 0.7 and 1.0 mm, then
+    # the loading branch to a 1 N peak and a rupture
+    f = np.clip((d - 0.5) * 0.3, 0.0, 0.035)
+    f = np.where((d > 0.7) & (d < 1.0), 0.035 - 0.005 * np.sin(np.pi * (d - 0.7) / 0.3), f)
+    f = np.where(d >= 1.0, 0.035 + (d - 1.0) * 0.8, f)
+    return np.where(d > 2.2, 0.3, f)
+
+
+def test_first_contact_ignores_noise_dips_on_a_plateau_above_the_trigger():
+    # 0.01 mm rows, 3 per bin, noise sd 0.01 N: a bin's sd is 0.0058 N, and the plateau lies
+    # 2-3 of them above the 0.018 N trigger. The noise-free crossing is 0.5 + 0.018 / 0.3 mm.
+    # The plateau begins at 0.617 mm; a zero there or later would have taken a noise dip for
+    # the start of contact (the earlier last-row-below rule did so in 28 of these 300 draws).
+    d = np.arange(0.0, 6.0, 0.01)
+    f0 = _plateau_curve(d)
+    truth = 0.5 + 0.018 / 0.3
+    assert curve.first_contact(d, f0, 0.018)[1] == pytest.approx(truth, abs=1e-12)
+    rng = np.random.default_rng(1)
+    zeros = np.array([curve.first_contact(d, f0 + rng.normal(0.0, 0.01, d.size), 0.018)[1]
+                      for _ in range(300)])
+    assert np.all(np.abs(zeros - truth) < 0.1), zeros[np.abs(zeros - truth) >= 0.1]
+
+
+def test_first_contact_ignores_a_spike_before_contact_but_not_a_lost_contact():
+    d = np.arange(0.0, 6.0, 0.01)
+    f = _plateau_curve(d)
+    truth = 0.5 + 0.018 / 0.3
+    spiked = f.copy()
+    spiked[20:23] = 0.05   # a knock of 3 x the trigger during the pre-contact travel, one bin long
+    assert curve.first_contact(d, spiked, 0.018)[1] == pytest.approx(truth, abs=1e-9)
+    # the specimen touches, rolls off and lies free for 0.9 mm: contact starts at the second rise
+    lost = np.where((d > 0.62) & (d < 1.5), 0.0, f)
+    lost = np.where(d >= 1.5, np.maximum(0.0, (d - 1.5) * 0.3), lost)
+    lost = np.where(d >= 1.5 + 0.035 / 0.3, 0.035 + (d - 1.5 - 0.035 / 0.3) * 0.8, lost)
+    assert curve.first_contact(d, lost, 0.018)[1] == pytest.approx(1.5 + 0.018 / 0.3, abs=1e-9)

@@ -10,8 +10,8 @@ test then builds specimens from those curves with diameter scatter (sd
 most one effect the loop is not told about, and checks that the loop names
 it, recovers its parameter within the stated tolerance with a 95 % interval
 that covers it and cuts the error, adds nothing when nothing was planted,
-withholds an effect while the improved model is pinned to a bound, and names
-no wrong effect where it cannot find the planted one.
+uses measured diameters instead of fitting one, and names no wrong effect
+where it cannot find the planted one.
 """
 from __future__ import annotations
 
@@ -45,29 +45,27 @@ PLANTED_SPECIMEN = {"none": [], "cortex_stiffness": ["bond.cortex_stiffness_fact
                     "strength_scatter": ["bond.strength_scatter=0.45"]}
 
 
-# Six centre packings: the model mean's error is sqrt(5 / 6) = 0.91 x the five fit specimens'
-# mean's (with 3, 1.29 x). With 3 the bootstrap null, which draws sigma_b as the data do,
-# sets a 0.6 mm toe's gain (22.1) below its threshold (29.8, p = 0.098); with 6 the toe is
-# named (gain 17.0 against 15.9, p = 0.049). The old Gaussian null with the observed sigma_b
-# was anti-conservative (size ~0.1 at alpha 0.05 on Gaussian curves with these covariances).
-# The tests keep 3 (CI time) and plant a toe the calibrated gate finds with 3: see PLANTED_TOE_MM.
-CENTRE_SEEDS = (1, 2, 3)
-# The planted seating toe (test_planted_seating_toe and the CLI test). Measured on these
-# specimens (rng 5) with 3 centre seeds and 60 replicates, toe gain against the gate's
-# threshold (null p): 0.6 mm 22.1 / 29.8 (0.098, not named), 0.8 mm 44.4 / 26.4 (0.016, but a
-# specimen's trigger zero lies earlier than the paired check allows), 1.0 mm 18.3 / 23.7
-# (0.098, not named), 1.2 mm 82.8 / 19.1 (0.016, beyond every replicate). The gain is not
-# monotonic in the toe size on one draw; 1.2 mm is the smallest size tried that is named with
-# a clear margin and passes every assertion. docs/loop.md: the detection table.
+# Six centre packings, as many as the fit specimens and more: the model mean's error is
+# sqrt(5 / 6) = 0.91 x the five fit specimens' mean's (with 3, 1.29 x; the loop asks for at
+# least as many seeds as fit specimens). With 3, the centre packings 1-3 reach the trigger
+# 0.01 mm later than the specimens' packings 11-16, a toe maps that to ~0.03 mm, and the
+# planted toe was fitted 0.15-0.22 mm large with intervals that missed it in 6 of 11 cases
+# (docs/loop.md, "The trigger zero and the toe"); with 6 the intervals cover it.
+CENTRE_SEEDS = (1, 2, 3, 4, 5, 6)
+# The planted seating toe (test_planted_seating_toe and the CLI test). With 6 centre seeds
+# and 60 replicates, toe gain against the gate's threshold on these specimens (rng 5 / 6):
+# 0.6 mm 36.4 / 25.8 named, 17.9 / 18.2 not (p 0.066); 1.0 mm 214 / 17.4 and 93 / 22.5;
+# 1.2 mm 261 / 30.1 and 169 / 29.0, sized 1.30 (1.10-1.47) and 1.27 (1.08-1.44) mm.
 PLANTED_TOE_MM = 1.2
 
 
 def _config(cache_dir, **kw):
     # no simulated check (verify_runs 0): the planted cases were sized on the surrogate's verdict
-    return lp.LoopConfig(SCENE, [lp.parse_free("bond.normal_stiffness_per_area=4.0e7:5.2e7")],
-                         candidates=CANDIDATES, levels=LEVELS, seeds=CENTRE_SEEDS, level_seeds=2, holdout=1,
-                         cache_dir=str(cache_dir), base_overrides=(STOP,), workers=2,
-                         **{"null_replicates": 60, "verify_runs": 0, **kw})
+    free = kw.pop("free", "bond.normal_stiffness_per_area=4.0e7:5.2e7")
+    return lp.LoopConfig(SCENE, [lp.parse_free(free)], **{
+        "candidates": CANDIDATES, "levels": LEVELS, "seeds": CENTRE_SEEDS, "level_seeds": 2, "holdout": 1,
+        "cache_dir": str(cache_dir), "base_overrides": (STOP,), "workers": 2,
+        "null_replicates": 60, "verify_runs": 0, **kw})
 
 
 def _measured_sets(planted):
@@ -120,11 +118,12 @@ def sims(tmp_path_factory):
     return cache_dir
 
 
-def _specimens(cache_dir, planted="none", chain=(), rng_seed=5):
+def _specimens(cache_dir, planted="none", chain=(), rng_seed=5, noise_sd_N=0.01, give_diameter=False):
     curves = SimCache(cache_dir).simulate(SCENE, _measured_sets(planted))
     rng = np.random.default_rng(rng_seed)
     return [syn.make_specimen(f"{planted}{i}", c.displacement_mm, c.force_N, rng, 15.0,
-                              diameter_sd_mm=0.2, chain=list(chain), noise_sd_N=0.01)
+                              diameter_sd_mm=0.2, chain=list(chain), noise_sd_N=noise_sd_N,
+                              give_diameter=give_diameter)
             for i, c in enumerate(curves)]
 
 
@@ -140,7 +139,14 @@ def _assert_error_cut(rep):
     # at the trigger force the toe's start no longer weighs in: 0.186 before and after.)
     win = next(c for c in rep["candidates"] if c["name"] == rep["effect"])
     assert win["holdout_chi2"] < rep["base"]["holdout_chi2"]
-    assert abs(after["fit"]["rupture_force_error_N"]) <= abs(before["fit"]["rupture_force_error_N"]) + 0.02
+    # The rupture force after agrees with the measured within twice its 1-sd uncertainty (the
+    # specimens' and the centre seeds' scatter). Not "no worse than before": a measuring-chain
+    # effect leaves the rupture force as it is, but it frees the base stiffness from the lower
+    # bound the base fit pinned it to (the toe softens the start), and at the freed stiffness
+    # the six centre packings rupture 0.028 N (3 %) above the specimens' packings, where the
+    # pinned base model happened to match them (-0.0001 N); the uncertainty is 0.04 N.
+    r = rep["residual_after"]["scalars_fit"]["rupture_force_N"]
+    assert abs(r["residual"]) <= 2 * r["uncertainty"], r
 
 
 def _assert_covers(rep, key, truth):
@@ -289,22 +295,18 @@ def test_planted_seating_toe(sims):
     assert rep["parameters"]["d_toe_mm"]["value"] == pytest.approx(d_toe, rel=0.2)   # stated tolerance 20 %
     _assert_covers(rep, "d_toe_mm", d_toe)
     _assert_error_cut(rep)
-    # The toe moves first contact. Compare with the same specimens (packings, diameters,
-    # noise) without the toe.
-    clean = _loop(sims, _specimens(sims)).report
-    # Both count displacement from first contact at the trigger force (2 % of the mean peak).
-    # With the toe the force reaches it later, on the toe's slow quadratic start: every toe
-    # specimen's zero lies beyond the same packing's clean zero c, by at least the noise-free
-    # sqrt(2 d_toe c) - c less 0.02 mm (noise of half the trigger force on that flat start
-    # makes the last bin below the trigger fall later still). What is left of the toe after
-    # the trigger, d_toe / 2 - (sqrt(2 d_toe c) - c) (~0.1 mm for a 0.6 mm toe) on the measured rupture, is
-    # below what the paired comparison can show: the same packing with another noise draw at
-    # its flat top ruptures up to 0.15 mm apart on these 0.01 mm records (before the trigger
-    # zero the shift was the whole d_toe / 2 and was checked here).
-    fit = clean["specimens"]["fit"]
-    c = np.array([clean["contact_zero_mm"][nm] for nm in fit])
-    z = np.array([rep["contact_zero_mm"][nm] for nm in fit])
-    assert np.all(z - c >= np.sqrt(2 * d_toe * c) - c - 0.02), (z, c)
+    # The toe moves first contact. On the same specimens without noise (packings, diameters),
+    # the toe maps a simulated s to sqrt(2 d_toe s) below d_toe / 2, so where the clean record
+    # reaches the trigger at c, the toe record reaches it at sqrt(2 d_toe c). Up to 0.02 mm:
+    # a "measured" record interpolates the toe-mapped simulation samples (0.05 mm apart)
+    # linearly in the recorded displacement, and those chords of the toe's convex start lie
+    # above it (0.005-0.011 mm early at 0.6-1.2 mm). With noise the zeros scatter by ~0.03 mm
+    # (tests/test_curve.py bounds the rule's noise error).
+    f_t = rep["trigger_force_N"]
+    zero = lambda s: lp.contact_zeroed(s.displacement_mm, s.force_N, f_t, zero_only=True)  # noqa: E731
+    c = np.array([zero(s) for s in _specimens(sims, noise_sd_N=0.0)])
+    z = np.array([zero(s) for s in _specimens(sims, chain=chain, noise_sd_N=0.0)])
+    assert np.all(np.abs(z - np.sqrt(2 * d_toe * c)) < 0.02), (z, c)
 
 
 def test_planted_frame_compliance(sims):
@@ -316,18 +318,29 @@ def test_planted_frame_compliance(sims):
     _assert_error_cut(rep)
 
 
-def test_planted_cortex_stiffness_waits_for_a_wider_range(sims):
-    # Cortex bonds 3x stiffer drive the base stiffness to the upper bound of 4.0e7-5.2e7 N/m^3,
-    # with the cortex factor too. cortex_stiffness passes the gate, but while the improved
-    # model is pinned it may stand in for the missing range: withheld, and the report says
-    # which bound to widen (the issue: "base stiffness at its upper bound ... unflagged").
-    rep = _loop(sims, _specimens(sims, planted="cortex_stiffness")).report
+def test_planted_cortex_stiffness_with_measured_diameters(sims):
+    # Cortex bonds 3x stiffer, every specimen's diameter given (as a --geometry file gives it):
+    # diameter_scaling is not a candidate (the issue: D = 16.43 mm was added where the stalks
+    # measured 14.9-15.35 mm). Without the effect the base stiffness goes to the upper bound of
+    # 4.0e7-5.2e7 N/m^3 and is flagged; cortex_stiffness passes the gate and brings it inside
+    # (5.1e7), so it is added, and the residual is then within its null.
+    rep = _loop(sims, _specimens(sims, planted="cortex_stiffness", give_diameter=True)).report
+    assert rep["measured_diameters_mm"] is not None
+    assert "diameter_scaling" not in {c["name"] for c in rep["candidates"]}
     assert rep["at_bound"] == ["bond.normal_stiffness_per_area"]
-    assert rep["effect"] is None
-    assert rep["withheld"].startswith("cortex_stiffness passes the gate")
-    assert "bond.normal_stiffness_per_area" in rep["withheld"] and "widen --free" in rep["withheld"]
-    best = next(c for c in rep["candidates"] if c["name"] == "cortex_stiffness")
-    assert best["significant"]
+    assert rep["effect"] == "cortex_stiffness" and rep["at_bound_with_effect"] == []
+    assert rep["leftover"]["verdict"] == "the residual is within its null"
+    _assert_error_cut(rep)
+
+
+@pytest.mark.xfail(strict=True, reason="issue 15, open: the cortex factor is fitted 2.2 (95 % interval "
+                   "1.7-2.8) against the planted 3, the base stiffness 5.1e7 against 4.61e7: the two "
+                   "trade along a ridge that the main-effects surrogate (no interaction) places by its "
+                   "design levels (with the range 4.0e7-4.4e7: 3.7 at 4.2e7), and the bootstrap does not "
+                   "count that surrogate error (docs/loop.md)")
+def test_planted_cortex_stiffness_interval_covers_the_truth(sims):
+    rep = _loop(sims, _specimens(sims, planted="cortex_stiffness", give_diameter=True)).report
+    _assert_covers(rep, "bond.cortex_stiffness_factor", 3.0)
 
 
 def test_planted_strength_scatter_is_not_misattributed(sims):

@@ -119,7 +119,7 @@ def config(free="bond.normal_stiffness_per_area=3.5e7:6.0e7", **kw):
     kw.setdefault("seeds", (1, 2, 3, 4, 5, 6))
     kw.setdefault("level_seeds", 2)
     return lp.LoopConfig(SCENE, [lp.parse_free(free)], candidates=CANDIDATES, holdout=1,
-                         base_overrides=(STOP,), verify_runs=1, **kw)
+                         base_overrides=(STOP,), **{"verify_runs": 1, **kw})
 
 
 def run(specs, **kw):
@@ -277,7 +277,11 @@ def test_planted_frame_compliance_is_named_and_covered():
 
 
 def test_planted_cortex_stiffness_is_named():
-    rep = run(specimens(planted=["bond.cortex_stiffness_factor=3"])).report
+    # Two verification seeds: with one (seed 1) the simulated check withdrew the correct factor
+    # (2.99 against the planted 3) on this draw: that one packing's improved simulation fitted
+    # worse than its base (chi2 95.1 against 93.7) where the surrogate predicted 49.5 against
+    # 86.4 for the same packing. With two seeds it is kept on draws 5, 6 and 7 (2026-12-22).
+    rep = run(specimens(planted=["bond.cortex_stiffness_factor=3"]), verify_runs=2).report
     assert rep["effect"] == "cortex_stiffness"
     p = rep["parameters"]["bond.cortex_stiffness_factor"]
     lo, hi = p["bootstrap"]["interval"]
@@ -346,6 +350,11 @@ def test_base_parameter_at_its_bound_blocks_attribution():
     assert rep["at_bound"] == ["bond.normal_stiffness_per_area"]
     assert rep["base"]["parameters"]["bond.normal_stiffness_per_area"]["at_bound"]
     assert rep["effect"] is None
+    # Two rules can stop it. Every candidate refitted with the base still at a bound is
+    # withheld; on this draw cortex_stiffness brings the base inside the range (a stiffer
+    # cortex stands in for the missing stiffness), passes the gate, and the simulated check
+    # withdraws it (2026-12-22: simulated chi2 107 against the base's 57).
+    assert ("sit at a bound" in rep["withheld"]) or ("simulated check disagrees" in rep["withheld"]), rep["withheld"]
 
 
 # --------------------------------------------------------------------------- the simulated check

@@ -3,7 +3,7 @@
 Usage (from the repository root; the mini-scene simulations are cached in DIR):
 
     TDEM_LOOP_TEST_CACHE=DIR python -m pytest tests/test_loop.py     # simulate once
-    python docs/loop_cases/toe_detection.py DIR [--toes 0.6,0.8,1.0,1.2] [--rng 5] [--mode test,cli]
+    python docs/loop_cases/toe_detection.py DIR [--toes 0.6,0.8,1.0,1.2] [--rng 5] [--mode test,cli] [--centre-seeds 1,2,3,4,5,6]
 
 For each planted toe size: the toe's gain against the null gate's threshold and its null p-value,
 what the loop names, the fitted size with its 95 % bootstrap interval, and whether the other
@@ -75,7 +75,11 @@ def main():
     ap.add_argument("--toes", default="0.6,0.8,1.0,1.2")
     ap.add_argument("--rng", default="5")
     ap.add_argument("--mode", default="test,cli")
+    ap.add_argument("--centre-seeds", default=None,
+                    help="centre packing seeds instead of the tests' (e.g. 1,2,3,4,5,6; simulated into the cache if missing)")
     a = ap.parse_args()
+    if a.centre_seeds:
+        t.CENTRE_SEEDS = tuple(int(x) for x in a.centre_seeds.split(","))
     print("| mode | rng | toe (mm) | gain / threshold | null p | named | size (95 % interval) | covers | within 20 % "
           "| error cut | trigger-zero check |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")

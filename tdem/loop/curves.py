@@ -14,7 +14,7 @@ import numpy as np
 
 from tdem.loop.surrogate import curve_on_grid
 from tdem.measure.curve import (BIN_COUNT, RUPTURE_DROP_FRACTION, bin_curve, find_rupture, first_contact,
-                                initial_stiffness, nrmse, post_peak_drop, zero_at_contact)
+                                initial_stiffness, nrmse, post_peak_drop, trigger_crossing, zero_at_contact)
 
 
 @dataclass
@@ -81,17 +81,10 @@ def zeroed_coarse(d: np.ndarray, f: np.ndarray, trigger_N: float) -> Tuple[np.nd
         d, f = np.concatenate([[0.0], d]), np.concatenate([[0.0], f])
     if d.size > BIN_COUNT:   # bin_curve bins it: the full rule
         return contact_zeroed(d, f, trigger_N)
-    top = int(np.argmax(f))
-    below = np.nonzero(f[: top + 1] < trigger_N)[0]
-    if below.size == 0:
+    j, zero = trigger_crossing(d, f, trigger_N)
+    if j == 0:
         return d - d[0], f
-    j = int(below[-1])
-    if j + 1 >= d.size:
-        return d[j:] - d[j], f[j:]
-    df = f[j + 1] - f[j]
-    w = (trigger_N - f[j]) / df if df > 0 else 1.0
-    zero = d[j] + min(max(w, 0.0), 1.0) * (d[j + 1] - d[j])
-    return d[j + 1:] - zero, f[j + 1:]
+    return d[j:] - zero, f[j:]
 
 
 def bin_means(values: np.ndarray, n_bins: int) -> np.ndarray:

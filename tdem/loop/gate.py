@@ -15,6 +15,7 @@ from scipy import stats
 
 from tdem.loop import catalogue as cat
 from tdem.loop.curves import bin_means
+from tdem.loop.surrogate import curve_on_grid
 from tdem.loop.fit import AIC_TIE, Fit, Model, Objective, adequate, cv_chi2, fit_model, pooled_variance
 
 if TYPE_CHECKING:
@@ -24,8 +25,29 @@ NOT_EXPLAINED = "no catalogue effect explains the residual"
 WITHIN_NULL = "the residual is within its null"
 
 
+def truth_seed_deviations(obj: Objective, truth: Model, truth_fit: Fit) -> np.ndarray:
+    """The centre seeds' deviations about their mean as the truth model maps them: each seed's
+    curve at the fitted values, through the truth's measuring chain and zeroed at first
+    contact, in bins.
+
+    The model mean's error passes through the chain as the seeds' curves do. A seating toe
+    maps a simulated s to sqrt(2 d_toe s) on its start, so a packing whose force reaches the
+    trigger 0.01 mm later reaches it ~0.03 mm later under a 1 mm toe: the mini stalk's three
+    centre packings start that much later than the specimens' six, the toe was fitted
+    0.15-0.2 mm large, and replicates drawn with the seeds' unmapped deviations gave
+    intervals that did not cover it (docs/loop.md, "The trigger zero and the toe").
+    Without a chain (the base model) these are the objective's own seed deviations up to the
+    fitted parameters' response.
+    """
+    if not truth_fit.runs:
+        return obj.seed_deviations
+    grid = truth.surrogate.grid_mm
+    c = bin_means(np.array([curve_on_grid(d, f, grid) for d, f in truth_fit.runs]), obj.n_bins)
+    return c - c.mean(0)
+
+
 def replicate_objectives(obj: Objective, curve: np.ndarray, n_rep: int,
-                         rng: np.random.Generator) -> List[Objective]:
+                         rng: np.random.Generator, seed_deviations: Optional[np.ndarray] = None) -> List[Objective]:
     """The objectives the loop would see if ``curve`` were the truth (a bootstrap of the curves).
 
     A replicate draws as many specimens and centre seeds as there are: each is the truth
@@ -40,10 +62,12 @@ def replicate_objectives(obj: Objective, curve: np.ndarray, n_rep: int,
     Whole vectors, not Gaussian combinations of them: much of the scatter is where a sharp
     rupture drop falls, and a drawn specimen's drop is one that happened. Sigma from the
     draws: the observed chi^2 divides by a variance estimated from a dozen curves; a null
-    that treats it as known is too narrow.
+    that treats it as known is too narrow. ``seed_deviations`` replace the objective's
+    (:func:`truth_seed_deviations`).
     """
     b = bin_means(np.asarray(curve, float)[None, :], obj.n_bins)[0]
-    pool = np.nan_to_num(np.concatenate([obj.specimen_deviations, obj.seed_deviations]))
+    seed_dev = obj.seed_deviations if seed_deviations is None else seed_deviations
+    pool = np.nan_to_num(np.concatenate([obj.specimen_deviations, seed_dev]))
     pool = pool * math.sqrt(pool.shape[0] / obj.dof)
     n_spec, n_seed = obj.specimen_deviations.shape[0], obj.n_seed
     out = []
@@ -62,7 +86,8 @@ def null_improvements(obj: Objective, truth: Model, truth_fit: Fit, alternatives
     chi2 improvement over it, for ``n_rep`` replicates: arrays (n_rep,), (n_rep, n_alt)."""
     chi_t = np.empty(n_rep)
     gains = np.empty((n_rep, len(alternatives)))
-    for r, o in enumerate(replicate_objectives(obj, truth_fit.curve, n_rep, rng)):
+    seeds = truth_seed_deviations(obj, truth, truth_fit)
+    for r, o in enumerate(replicate_objectives(obj, truth_fit.curve, n_rep, rng, seeds)):
         ft = fit_model(truth, o, starts=[truth_fit.values], light=True)
         chi_t[r] = ft.chi2
         for j, alt in enumerate(alternatives):
@@ -84,7 +109,7 @@ def bootstrap_parameters(obj: Objective, model: Model, fit: Fit, n_rep: int, rng
     show), clipped to the bounds.
     """
     vals = {p.name: [] for p in model.params}
-    for o in replicate_objectives(obj, fit.curve, n_rep, rng):
+    for o in replicate_objectives(obj, fit.curve, n_rep, rng, truth_seed_deviations(obj, model, fit)):
         f = fit_model(model, o, starts=[fit.values], light=True)
         for k, v in f.values.items():
             vals[k].append(v)

@@ -500,6 +500,11 @@ def _curve_report(cfg: LoopConfig, meas: MeasuredSet, des: Design, bs: BaseStage
             "per_specimen_rms_N": {names[i]: float(np.sqrt(np.nanmean((data.on_grid[i] - base_fit.curve) ** 2)))
                                    for i in range(n)},
         },
+        # the same scalar parts after the effect, with their uncertainty: a chain effect cannot
+        # change the rupture force, but the base parameters it frees from a bound can
+        "residual_after": ({"scalars_fit": scalar_residuals(final.runs, fit_idx, meas.scalars, drop),
+                            "scalars_holdout": scalar_residuals(final.runs, hold_idx, meas.scalars, drop)
+                            if hold_idx else None} if final else None),
         "measured_scalars": {names[i]: meas.scalars[i] for i in range(n)},
         "force_noise_sd_N": {names[i]: noise[i] for i in range(n)},
         "effect": winner.name if winner else None,

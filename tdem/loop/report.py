@@ -275,14 +275,20 @@ def _md_base_fit(rep: dict) -> List[str]:
 
 
 def _md_residual(rep: dict) -> List[str]:
-    L = ["", "## Residual of the base fit (measured - simulated, fit set)", "",
-         "| quantity | measured | simulated | residual | 1-sd uncertainty |", "| --- | --- | --- | --- | --- |"]
+    after = (rep.get("residual_after") or {}).get("scalars_fit")
+    head = "| quantity | measured | simulated | residual | 1-sd uncertainty |"
+    rule = "| --- | --- | --- | --- | --- |"
+    if after:
+        head += f" residual with {rep['effect']} | 1-sd uncertainty |"
+        rule += " --- | --- |"
+    L = ["", "## Residual of the base fit (measured - simulated, fit set)", "", head, rule]
     for q, r in rep["residual"]["scalars_fit"].items():
-        if r is None:
-            L.append(f"| {q} | - | - | - | - |")
-        else:
-            L.append(f"| {q} | {r['measured']:.4g} | {r['simulated']:.4g} | {r['residual']:+.4g} | "
-                     f"{r['uncertainty']:.3g} |")
+        row = (f"| {q} | - | - | - | - |" if r is None else
+               f"| {q} | {r['measured']:.4g} | {r['simulated']:.4g} | {r['residual']:+.4g} | {r['uncertainty']:.3g} |")
+        if after:
+            a = after.get(q)
+            row += " - | - |" if a is None else f" {a['residual']:+.4g} | {a['uncertainty']:.3g} |"
+        L.append(row)
     return L + ["", "Uncertainty: specimen sd / sqrt(n) and packing-seed sd / sqrt(n_seeds) in quadrature.", ""]
 
 

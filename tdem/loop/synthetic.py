@@ -12,6 +12,14 @@ overrides) passed through what a test would add on top:
 4. sampling on an even displacement grid and white force noise
    (:class:`~tdem.loop.effects.MeasurementNoise`).
 
+The diameter is one draw from ``rng`` and the noise comes from a stream of its
+own spawned from ``rng``, so a set of specimens made with one generator gets
+the same diameters and the same noise whatever chain is planted (common random
+numbers). Before 2026-12-22 the noise was drawn from ``rng`` itself: a planted
+toe or frame lengthens the record and with it the noise draw, so every later
+specimen of the set had other diameters and other noise, and a detection
+table over toe sizes compared different datasets.
+
 The loop under test is never told which effect was planted.
 """
 from __future__ import annotations
@@ -30,7 +38,9 @@ from tdem.measure.measured import Specimen
 def make_specimen(name: str, displacement_mm, force_N, rng: np.random.Generator,
                   model_diameter_mm: float, diameter_sd_mm: float = 0.0,
                   chain: Sequence[Tuple[fx.Effect, dict]] = (), noise_sd_N: float = 0.0,
-                  step_mm: float = 0.01) -> Specimen:
+                  step_mm: float = 0.01, give_diameter: bool = False) -> Specimen:
+    """A "measured" specimen (module docstring); ``give_diameter`` records the drawn diameter
+    as the specimen's measured geometry, as a user's --geometry file would give it."""
     d = np.asarray(displacement_mm, float)
     f = np.asarray(force_N, float)
     if d.min() > 0:
@@ -43,9 +53,11 @@ def make_specimen(name: str, displacement_mm, force_N, rng: np.random.Generator,
     f = resample(d, f, grid)
     ok = np.isfinite(f)
     grid, f = grid[ok], f[ok]
+    noise_rng = rng.spawn(1)[0]
     if noise_sd_N > 0:
-        f = f + rng.normal(0.0, noise_sd_N, f.shape)
-    return Specimen(name=name, source_file="<synthetic>", displacement_mm=grid, force_N=f)
+        f = f + noise_rng.normal(0.0, noise_sd_N, f.shape)
+    return Specimen(name=name, source_file="<synthetic>", displacement_mm=grid, force_N=f,
+                    geometry={"diameter_mm": diameter} if give_diameter else None)
 
 
 def write_csv(path, spec: Specimen) -> Path:

@@ -36,15 +36,24 @@ Rules, in one place:
   below ``slope_fraction`` (10 %) of the initial stiffness (taken up to the
   peak). A knee, not a breakage: reported beside the rupture, never as it.
 * **First contact** (:func:`contact_zero`): with a trigger force F_t, the
-  specimen is in contact from the first row after the *last* row before
-  the peak force whose force lies below F_t; displacement zero is the
-  linear interpolation of the crossing of F_t between those two rows. Taking
-  the last crossing before the peak makes noise spikes above F_t during a
-  dwell or the pre-contact travel irrelevant. tdem's default trigger is
-  ``TRIGGER_FRACTION`` (2 %) of the peak force; measured and simulated
-  curves that are compared get the same absolute F_t (docs/loop.md). The
-  rule is applied to the binned curve (next point, :func:`first_contact`),
-  so the noise does not move the zero.
+  force up to the peak is replaced by its isotonic fit (the non-decreasing
+  curve closest to it in least squares, pool-adjacent-violators); the
+  specimen is in contact from the first row where that fit reaches F_t,
+  and displacement zero is the linear interpolation of the crossing of F_t
+  between that row and the one before. On a rising curve this is the
+  crossing itself. A noise spike above F_t during a dwell or the
+  pre-contact travel is pooled with the lower rows after it, and a noise
+  dip below F_t once the force has risen (a stalk's first contacts often
+  hold a plateau a few times F_t) with the higher rows before it, so
+  neither moves the zero; a real unloading below F_t, long enough to pull
+  the pooled force under it, still does. (Until 2026-12-22 the zero was
+  the last row below F_t before the peak: on the mini stalk's 0.03 N
+  plateau, with 1 % force noise, one noisy bin below the 0.018 N trigger
+  moved the zero by up to 0.35 mm and swallowed a planted seating toe.)
+  tdem's default trigger is ``TRIGGER_FRACTION`` (2 %) of the peak force;
+  measured and simulated curves that are compared get the same absolute
+  F_t (docs/loop.md). The rule is applied to the binned curve (next point,
+  :func:`first_contact`), so the noise does not move the zero.
 * **Binning before detection** (:func:`bin_curve`): measured curves are
   sampled densely (200 Hz is ~1 um of travel per sample at 10 mm/min), so
   a running maximum of raw samples follows the noise. Rupture and stiffness
@@ -59,6 +68,7 @@ from dataclasses import dataclass
 from typing import Optional, Tuple, Union
 
 import numpy as np
+from scipy.optimize import isotonic_regression
 
 
 TRIGGER_FRACTION = 0.02   # default trigger force, share of the peak force
@@ -358,26 +368,33 @@ def nrmse(a, b) -> float:
 def contact_zero(displacement_mm, force_N, trigger_N: float) -> Tuple[int, float]:
     """First contact by the trigger rule (module docstring): (first row in contact, zero in mm).
 
-    The first row in contact is the one after the last row before the peak
-    whose force is below ``trigger_N``; the zero is the displacement where
-    the force crosses ``trigger_N`` between those two rows (linear
-    interpolation). A curve that is at or above the trigger from its first
-    row (an export that already starts at the instrument's own trigger)
-    returns (0, its first displacement).
+    The first row in contact is the first row where the isotonic fit of the
+    force up to its peak reaches ``trigger_N``; the zero is the displacement
+    where that fit crosses ``trigger_N`` between the row before and it
+    (linear interpolation). A curve that is at or above the trigger from its
+    first row (an export that already starts at the instrument's own
+    trigger) returns (0, its first displacement).
     """
     d, f = _as_curve(displacement_mm, force_N)
     if d.size == 0:
         return 0, 0.0
+    return trigger_crossing(d, f, trigger_N)
+
+
+def trigger_crossing(d: np.ndarray, f: np.ndarray, trigger_N: float) -> Tuple[int, float]:
+    """:func:`contact_zero` on float arrays, without the checks (the loop's fits call it for
+    every model curve they compare)."""
     top = int(np.argmax(f))
-    below = np.nonzero(f[: top + 1] < trigger_N)[0]
-    if below.size == 0:
+    rising = isotonic_regression(f[: top + 1]).x
+    j = int(np.searchsorted(rising, trigger_N, side="left"))   # first row of the fit at or above F_t
+    if j == 0:
         return 0, float(d[0])
-    j = int(below[-1])
-    if j + 1 >= d.size:
+    if j > top:   # the peak lies below the trigger: no contact before the last row after it
+        j = min(top + 1, d.size - 1)
         return j, float(d[j])
-    df = f[j + 1] - f[j]
-    w = (trigger_N - f[j]) / df if df > 0 else 1.0
-    return j + 1, float(d[j] + np.clip(w, 0.0, 1.0) * (d[j + 1] - d[j]))
+    df = rising[j] - rising[j - 1]
+    w = (trigger_N - rising[j - 1]) / df if df > 0 else 1.0
+    return j, float(d[j - 1] + min(max(w, 0.0), 1.0) * (d[j] - d[j - 1]))
 
 
 def first_contact(displacement_mm, force_N, trigger_N: float, n_bins: int = BIN_COUNT) -> Tuple[int, float]:
