@@ -32,8 +32,11 @@ from tdem.loop.surrogate import build_surrogate
 
 SCENE = "tests/data/loop_mini.toml"   # the earlier mini specimen: see its header
 # Long enough that every measured rupture and its 15 % fall, shifted by a planted chain effect,
-# lie inside the compared window (0.84 x 6 = 5.04 mm): the loop refuses a shorter one.
-STOP = "walls.1.stop_displacement=6 mm"
+# lie inside the compared window (0.84 x 6.5 = 5.46 mm): the loop refuses a shorter one. With
+# 6 mm (5.04 mm) the window held them by 0.1-0.2 mm, and any change of the engine's last bits
+# moved some packings' falls out of it (the premultiplied bond kernel: a planted toe's rupture
+# at 4.71 mm falling at 5.12 mm, a stiff cortex's at 4.55 mm falling at 5.14 mm).
+STOP = "walls.1.stop_displacement=6.5 mm"
 # six packings: five fit, one held out. Packing scatter is large (deformation at rupture sd
 # ~0.5 mm between seeds), so four specimens cannot separate softening effects reliably.
 MEASURED_SEEDS = (11, 12, 13, 14, 15, 16)
