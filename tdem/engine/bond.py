@@ -52,9 +52,12 @@ def spin_cos_sin(angle: float):
 
 
 @ti.func
-def bond_update(n, v_rel, w_rel, w_mean_n: float, f_n: float, f_t, m_n: float, m_t, kn: float, kt: float,
-                area: float, j_polar: float, i_bend: float, dt: float):
-    """Advance one bond by dt; return the new (f_n, f_t, m_n, m_t) (A, J, I: bond_law.cross_section)."""
+def bond_update(n, v_rel, w_rel, w_mean_n: float, f_n: float, f_t, m_n: float, m_t, k_normal: float,
+                k_shear: float, k_twist: float, k_bend: float, dt: float):
+    """Advance one bond by dt; return the new (f_n, f_t, m_n, m_t).
+
+    The stiffnesses are the bond's, S_n A, S_t A, S_t J and S_n I (bond_law.bond_constants).
+    """
     c, s = spin_cos_sin(w_mean_n * dt)
     f_t_in = rotate_into_plane(f_t, n)
     m_t_in = rotate_into_plane(m_t, n)
@@ -64,18 +67,19 @@ def bond_update(n, v_rel, w_rel, w_mean_n: float, f_n: float, f_t, m_n: float, m
     v_t = v_rel - v_n * n
     w_n = w_rel.dot(n)
     w_t = w_rel - w_n * n
-    f_n_new = f_n + v_n * kn * area * dt
-    f_t_new = f_t_rot - v_t * (kt * area * dt)
-    m_n_new = m_n - w_n * kt * j_polar * dt
-    m_t_new = m_t_rot - w_t * (kn * i_bend * dt)
+    f_n_new = f_n + v_n * k_normal * dt
+    f_t_new = f_t_rot - v_t * (k_shear * dt)
+    m_n_new = m_n - w_n * k_twist * dt
+    m_t_new = m_t_rot - w_t * (k_bend * dt)
     return f_n_new, f_t_new, m_n_new, m_t_new
 
 
 @ti.func
-def bond_stresses(f_n: float, f_t, m_n: float, m_t, rb: float, area: float, j_polar: float, i_bend: float):
+def bond_stresses(f_n: float, f_t, m_n: float, m_t, inverse_area: float, radius_over_polar: float,
+                  radius_over_bend: float):
     """Maximum tensile and shear stress on the bond's cross-section (Pa)."""
-    sigma = f_n / area + m_t.norm() * rb / i_bend
-    tau = f_t.norm() / area + ti.abs(m_n) * rb / j_polar
+    sigma = f_n * inverse_area + m_t.norm() * radius_over_bend
+    tau = f_t.norm() * inverse_area + ti.abs(m_n) * radius_over_polar
     return sigma, tau
 
 

@@ -69,8 +69,8 @@ class BondLaw:
 def cross_section(rb):
     """(A, J, I) of a bond disk of radius rb: area, polar and bending second moments.
 
-    The kernels read it from :func:`bond_constants`, made with this function once
-    per bond.
+    The kernels never form it: they read its products with the stiffnesses and
+    its quotients from :func:`bond_constants`, made from this function.
     """
     area = PI * rb * rb
     j_polar = 0.5 * area * rb * rb
@@ -117,27 +117,33 @@ def bond_parameters(law: BondLaw, radius: np.ndarray, region: np.ndarray, pairs:
 
 
 # The constants the bond kernel reads every step, one row per bond, side by side in one field:
-# one memory stream per bond instead of one per quantity. The kernel combines them in the same
-# order as when it formed the cross-section itself, so runs keep their bits (the loop's tests
-# on tdem's own chaotic mini-scene data depend on them).
+# one memory stream per bond instead of one per quantity, and every product and quotient of
+# them that the law needs is formed once here, in float64, instead of at every step.
+# On the coarse stalk the step went 1.09x faster on one thread (docs/benchmarks.md section 3).
 BOND_CONSTANTS = (
-    "normal_stiffness_per_area_N_per_m3",   # S_n
-    "shear_stiffness_per_area_N_per_m3",    # S_t
-    "area_m2",                              # A = pi R_B^2
-    "polar_moment_m4",                      # J = A R_B^2 / 2
-    "bending_moment_m4",                    # I = J / 2
-    "disk_radius_m",                        # R_B
+    "normal_stiffness_N_per_m",        # S_n A
+    "shear_stiffness_N_per_m",         # S_t A
+    "twist_stiffness_N_m",             # S_t J
+    "bend_stiffness_N_m",              # S_n I
+    "inverse_area_per_m2",             # 1 / A
+    "radius_over_polar_per_m3",        # R_B / J
+    "radius_over_bend_per_m3",         # R_B / I
     "critical_normal_stress_Pa",
     "critical_shear_stress_Pa",
     "separation_distance_m",
     "length_at_formation_m",
-    "normal_damping_N_s_per_m",             # 2 zeta sqrt(S_n A m*)
-    "shear_damping_N_s_per_m",              # 2 zeta sqrt(S_t A m*)
+    "inverse_separation_span_per_m",   # 1 / (separation distance - length at formation)
+    "normal_damping_N_s_per_m",        # 2 zeta sqrt(S_n A m*)
+    "shear_damping_N_s_per_m",         # 2 zeta sqrt(S_t A m*)
+    "branch_share_i",                  # r_i / (r_i + r_j): i's share of the centre line
+    "branch_share_j",
+    "disk_radius_m",                   # R_B (the bond table reads it; the kernels use the products)
 )
 BC = {name: k for k, name in enumerate(BOND_CONSTANTS)}
 
 
-def bond_constants(params: dict, length_m: np.ndarray, mass_i: np.ndarray, mass_j: np.ndarray) -> np.ndarray:
+def bond_constants(params: dict, length_m: np.ndarray, radius_i: np.ndarray, radius_j: np.ndarray,
+                   mass_i: np.ndarray, mass_j: np.ndarray) -> np.ndarray:
     """(bonds, len(BOND_CONSTANTS)) float64: the per-bond constants of the kernels, from bond_parameters."""
     rb = np.asarray(params["disk_radius_m"], float)
     kn = np.asarray(params["normal_stiffness_per_area_N_per_m3"], float)
@@ -145,20 +151,28 @@ def bond_constants(params: dict, length_m: np.ndarray, mass_i: np.ndarray, mass_
     area, j_polar, i_bend = cross_section(rb)
     m_red = mass_i * mass_j / (mass_i + mass_j)
     zeta = np.asarray(params["damping_ratio"], float)
+    sep = np.asarray(params["separation_distance_m"], float)
+    with np.errstate(divide="ignore"):
+        # a separation distance equal to the formation length gives an infinite ratio, as before
+        inverse_span = 1.0 / (sep - length_m)
     columns = {
-        "normal_stiffness_per_area_N_per_m3": kn,
-        "shear_stiffness_per_area_N_per_m3": kt,
-        "area_m2": area,
-        "polar_moment_m4": j_polar,
-        "bending_moment_m4": i_bend,
-        "disk_radius_m": rb,
+        "normal_stiffness_N_per_m": kn * area,
+        "shear_stiffness_N_per_m": kt * area,
+        "twist_stiffness_N_m": kt * j_polar,
+        "bend_stiffness_N_m": kn * i_bend,
+        "inverse_area_per_m2": 1.0 / area,
+        "radius_over_polar_per_m3": rb / j_polar,
+        "radius_over_bend_per_m3": rb / i_bend,
         "critical_normal_stress_Pa": params["critical_normal_stress_Pa"],
         "critical_shear_stress_Pa": params["critical_shear_stress_Pa"],
-        "separation_distance_m": params["separation_distance_m"],
+        "separation_distance_m": sep,
         "length_at_formation_m": length_m,
-        # the kernel formed these at every step, in this order, where the damping ratio was above 0
-        "normal_damping_N_s_per_m": np.where(zeta > 0.0, 2.0 * zeta * np.sqrt(kn * area * m_red), 0.0),
-        "shear_damping_N_s_per_m": np.where(zeta > 0.0, 2.0 * zeta * np.sqrt(kt * area * m_red), 0.0),
+        "inverse_separation_span_per_m": inverse_span,
+        "normal_damping_N_s_per_m": 2.0 * zeta * np.sqrt(kn * area * m_red),
+        "shear_damping_N_s_per_m": 2.0 * zeta * np.sqrt(kt * area * m_red),
+        "branch_share_i": radius_i / (radius_i + radius_j),
+        "branch_share_j": radius_j / (radius_i + radius_j),
+        "disk_radius_m": rb,
     }
     return np.stack([np.asarray(columns[name], float) for name in BOND_CONSTANTS], axis=1).reshape(-1, len(BOND_CONSTANTS))
 

@@ -240,9 +240,9 @@ class Engine:
         d = pos[j] - pos[i]
         s.b_i.from_numpy(padded(i, np.int32))
         s.b_j.from_numpy(padded(j, np.int32))
-        mass = self.read("m").astype(float)
+        radius, mass = self.read("r").astype(float), self.read("m").astype(float)
         constants = bond_constants({key: column(key) for key in params[0]}, np.linalg.norm(d, axis=1),
-                                   mass[i], mass[j])
+                                   radius[i], radius[j], mass[i], mass[j])
         s.b_const.from_numpy(padded(constants, f))
         s.b_state.from_numpy(np.zeros(s.B, np.int32))
         s.b_time.from_numpy(np.full(s.B, np.nan, f))

@@ -80,37 +80,31 @@ def bond_step(s: ti.template(), b: ti.i32, step_share: float):
         j = s.b_j[b]
         r = s.rep[i]
         c = s.b_const[b]
-        kn = c[BC["normal_stiffness_per_area_N_per_m3"]]
-        kt = c[BC["shear_stiffness_per_area_N_per_m3"]]
-        area = c[BC["area_m2"]]
-        j_polar = c[BC["polar_moment_m4"]]
-        i_bend = c[BC["bending_moment_m4"]]
-        rb = c[BC["disk_radius_m"]]
         dt_hist = s.dt[r] * step_share
         d = s.x[j] - s.x[i]
         dist = d.norm()
         n = d / dist
-        ci = n * (dist * s.r[i] / (s.r[i] + s.r[j]))
-        cj = -n * (dist * s.r[j] / (s.r[i] + s.r[j]))
+        ci = n * (dist * c[BC["branch_share_i"]])
+        cj = -n * (dist * c[BC["branch_share_j"]])
         v_rel = s.v[j] + s.w[j].cross(cj) - s.v[i] - s.w[i].cross(ci)
         w_rel = s.w[j] - s.w[i]
         w_mean_n = 0.5 * (s.w[i] + s.w[j]).dot(n)
         fn, ft, mn, mt = bond_update(n, v_rel, w_rel, w_mean_n, s.b_fn[b], s.b_ft[b], s.b_mn[b], s.b_mt[b],
-                                     kn, kt, area, j_polar, i_bend, dt_hist)
+                                     c[BC["normal_stiffness_N_per_m"]], c[BC["shear_stiffness_N_per_m"]],
+                                     c[BC["twist_stiffness_N_m"]], c[BC["bend_stiffness_N_m"]], dt_hist)
         s.b_fn[b] = fn
         s.b_ft[b] = ft
         s.b_mn[b] = mn
         s.b_mt[b] = mt
         sigma_c = c[BC["critical_normal_stress_Pa"]]
         tau_c = c[BC["critical_shear_stress_Pa"]]
-        sigma, tau = bond_stresses(fn, ft, mn, mt, rb, area, j_polar, i_bend)
+        sigma, tau = bond_stresses(fn, ft, mn, mt, c[BC["inverse_area_per_m2"]],
+                                   c[BC["radius_over_polar_per_m3"]], c[BC["radius_over_bend_per_m3"]])
         s.b_sig_ratio[b] = sigma / sigma_c
         s.b_tau_ratio[b] = tau / tau_c
-        len0 = c[BC["length_at_formation_m"]]
-        sep = c[BC["separation_distance_m"]]
-        s.b_sep_ratio[b] = (dist - len0) / (sep - len0)
+        s.b_sep_ratio[b] = (dist - c[BC["length_at_formation_m"]]) * c[BC["inverse_separation_span_per_m"]]
         separated = 0
-        if s.break_on_separation[r] == 1 and dist > sep:
+        if s.break_on_separation[r] == 1 and dist > c[BC["separation_distance_m"]]:
             separated = 1
         failure = failure_mode(sigma, tau, sigma_c, tau_c, separated)
         if failure != MODE_INTACT:
