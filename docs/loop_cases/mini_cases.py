@@ -3,7 +3,7 @@
 Usage (from the repository root; the 36 mini-scene simulations are cached in DIR):
 
     TDEM_LOOP_TEST_CACHE=DIR python -m pytest tests/test_loop.py     # simulate once
-    python docs/loop_cases/mini_cases.py DIR [--replicates B] [--rng 5,6,7]
+    python docs/loop_cases/mini_cases.py DIR [--replicates B] [--rng 5,6,7] [--only TEXT]
 
 For each planted case and each rng draw of the diameters and noise: the effect the
 loop names, the fitted size with its 95 % bootstrap interval, and the residual verdict.
@@ -11,6 +11,7 @@ loop names, the fitted size with its 95 % bootstrap interval, and the residual v
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -44,8 +45,7 @@ CASES = [
 def _specimens(cache, planted, chain, rng, give_diameter=False, gain=None):
     specs = t._specimens(cache, planted=planted, chain=list(chain), rng_seed=rng, give_diameter=give_diameter)
     if gain is not None:   # a load cell that reads F (1 + gain F / 1 N)
-        for sp in specs:
-            sp.force_N = sp.force_N * (1 + gain * sp.force_N)
+        specs = [dataclasses.replace(sp, force_N=sp.force_N * (1 + gain * sp.force_N)) for sp in specs]
     return specs
 
 
@@ -54,11 +54,14 @@ def main():
     ap.add_argument("cache")
     ap.add_argument("--replicates", type=int, default=100)
     ap.add_argument("--rng", default="5")
+    ap.add_argument("--only", default="", help="run only the cases whose label contains this text")
     a = ap.parse_args()
     print("| planted | rng | named | size, 95 % interval | covers | residual after |")
     print("| --- | --- | --- | --- | --- | --- |")
     t0 = time.perf_counter()
     for label, planted, chain, truth, extra in CASES:
+        if a.only not in label:
+            continue
         for r in [int(x) for x in a.rng.split(",")]:
             specs = _specimens(a.cache, planted, chain, r, **extra)
             cfg = t._config(a.cache, null_replicates=a.replicates, verify_runs=0)
