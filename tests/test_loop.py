@@ -418,3 +418,103 @@ def test_summary_statistics_loop(sims):
         c = next(c for c in rep["candidates"] if c["name"] == name)
         assert c["parameters"][key]["value"] == pytest.approx(0.0, abs=1e-3)
         assert name not in rep["explaining_candidates"]
+
+
+def _write_exponent_tab(path, specimens, rng, speed_mm_s=0.5, rate_hz=200.0, pre_travel_mm=1.0, dwell_s=1.0):
+    """The specimens side by side as a Stable Micro Systems Exponent export: grams, CRLF, a dwell
+    at the start position, travel before the platen touches, and the return stroke; 0.01 N of
+    load-cell noise on every row (the specimens themselves are noise-free)."""
+    g0 = 9.80665
+    cols = []
+    for sp in specimens:
+        step = speed_mm_s / rate_hz
+        down = np.arange(0.0, pre_travel_mm + sp.displacement_mm[-1], step)
+        back = down[-1] - 4 * step * np.arange(1, int(down[-1] / (4 * step)) + 1)     # 4x faster up
+        u = np.concatenate([np.zeros(int(dwell_s * rate_hz)), down, back])
+        f = np.interp(u - pre_travel_mm, sp.displacement_mm, sp.force_N, left=0.0)
+        f[u.size - back.size:] *= np.clip(1 - np.arange(1, back.size + 1) / 20, 0, 1)   # unloads at once
+        f = f + rng.normal(0.0, 0.01, f.size)
+        cols.append((f / g0 * 1000, u, np.arange(u.size) / rate_hz))
+    head = ["Test ID:\t" + "\t\t\t".join(sp.name for sp in specimens) + "\t\t",
+            "\t".join("Force (g)\tDistance (mm)\tTime (sec)" for _ in specimens)]
+    rows = []
+    for i in range(max(c[0].size for c in cols)):
+        rows.append("\t".join("\t".join(f"{v[i]:.4f}" for v in c) if i < c[0].size else "\t\t" for c in cols))
+    path.write_bytes(("\r\n".join(head + rows) + "\r\n").encode("cp1252"))
+
+
+def test_loop_reads_an_instrument_export_with_dwell_pre_travel_and_return_stroke(sims, tmp_path):
+    # the toe case of the CLI test, written as one Exponent .tab as the texture analyser saves
+    # it: the loop cuts each record to its loading branch by itself, keeps the specimens' names
+    # and names and sizes the toe as it does on the trimmed CSV curves
+    specs = _specimens(sims, chain=[(fx.SeatingToe(), {"d_toe_mm": PLANTED_TOE_MM})], noise_sd_N=0.0)
+    specs = [syn.Specimen(f"ORSS {i + 1}", s.source_file, s.displacement_mm, s.force_N) for i, s in enumerate(specs)]
+    tab = tmp_path / "orss.tab"
+    _write_exponent_tab(tab, specs, np.random.default_rng(7))
+    out = tmp_path / "out"
+    from tdem.cli import main
+
+    argv = ["loop", "--scene", SCENE, "--measured", str(tab), "--out", str(out), "--set", STOP,
+            "--free", "bond.normal_stiffness_per_area=4.0e7:5.2e7",
+            "--effects", "seating_toe,frame_compliance,cortex_stiffness",
+            "--levels", "bond.cortex_stiffness_factor=4", "--seeds", ",".join(map(str, CENTRE_SEEDS)),
+            "--level-seeds", "2", "--cache", str(sims), "--verify-runs", "0", "--null-replicates", "60"]
+    assert main(argv) == 0
+    rep = json.loads((out / "loop_report.json").read_text())
+    assert sorted(rep["contact_zero_mm"]) == [f"ORSS {i}" for i in range(1, 7)]
+    # what the import cut: first contact lies the 1 mm of pre-travel plus the toe's own delay
+    # into each record (sqrt(2 d_toe c) for a clean zero c of 0.05-0.07 mm at that specimen's 2 %
+    # trigger: 0.35-0.41 mm), and the whole return stroke goes
+    from tdem.measure.measured import read_measured
+
+    read = read_measured([tab])
+    assert [sp.name for sp in read] == [sp.name for sp in specs]
+    for sp, made in zip(read, specs):
+        cut = sp.cut
+        assert 1.3 < cut["pre_contact_travel_mm"] < 1.45, (sp.name, cut)
+        # the return stroke runs back to within one row (0.01 mm) of the start position
+        assert cut["return_stroke_mm"] == pytest.approx(1.0 + made.displacement_mm[-1], abs=0.02), (sp.name, cut)
+    assert rep["effect"] == "seating_toe"
+    assert rep["parameters"]["d_toe_mm"]["value"] == pytest.approx(PLANTED_TOE_MM, rel=0.2)
+    _assert_covers(rep, "d_toe_mm", PLANTED_TOE_MM)
+    assert "ORSS 6" in (out / "report.md").read_text()
+
+
+def test_uncatalogued_load_cell_gain_is_not_given_a_catalogue_name(sims):
+    # a load cell that reads F (1 + 0.15 F / 1 N), an effect the catalogue does not hold: the
+    # loop must not pass it off as one that it does. The base fit takes it up as a stiffer
+    # stalk (the readings grow faster than the force), so the fitted stiffness lies above the
+    # same specimens' without the gain. (The residual after it is within its null, p 0.13-0.14
+    # on draws 5 and 6: at 1 % noise on five specimens the curvature of the gain is not
+    # resolved; docs/loop.md.)
+    import dataclasses
+
+    clean = _specimens(sims)
+    gained = [dataclasses.replace(s, force_N=s.force_N * (1 + 0.15 * s.force_N)) for s in clean]
+    rep = _loop(sims, gained).report
+    assert rep["effect"] is None and rep["withheld"] is None, (rep["effect"], rep["withheld"])
+    key = "bond.normal_stiffness_per_area"
+    k_clean = _loop(sims, clean).report["base"]["parameters"][key]["value"]
+    assert rep["base"]["parameters"][key]["value"] > k_clean
+
+
+def _frame_and_toe_report(sims):
+    chain = [(fx.SeatingToe(), {"d_toe_mm": PLANTED_TOE_MM}), (fx.FrameCompliance(), {"k_frame_N_per_mm": 1 / 0.3})]
+    return _loop(sims, _specimens(sims, chain=chain)).report
+
+
+def test_two_chain_effects_at_once_name_no_wrong_effect(sims):
+    # frame 0.3 mm/N and a 1.2 mm toe together: whatever is named is one of the two
+    rep = _frame_and_toe_report(sims)
+    pair = {"seating_toe", "frame_compliance"}
+    assert rep["effect"] in pair
+    assert rep["second_effect"] is None or rep["second_effect"]["name"] in pair - {rep["effect"]}
+
+
+@pytest.mark.xfail(strict=True, reason="issue 15, open: at this scatter the pair is not told apart from a "
+                   "larger toe: the toe is named (1.6 mm, the frame's share in its size); fitted together "
+                   "the pair lands near the truth (1.37 mm, 0.25 mm/N) but gains chi2 2.8 over the toe alone "
+                   "against a second-effect threshold of 19 (docs/loop.md)")
+def test_two_chain_effects_at_once_are_both_named(sims):
+    rep = _frame_and_toe_report(sims)
+    assert {rep["effect"], (rep["second_effect"] or {}).get("name")} == {"seating_toe", "frame_compliance"}

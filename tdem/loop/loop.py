@@ -401,7 +401,11 @@ def fit_base(cfg: LoopConfig, meas: MeasuredSet, des: Design, log) -> BaseStage:
     n_fit = len(meas.fit_idx)
     log(f"model mean from {sur.n_seeds} centre packings, data mean from {n_fit} specimens: the model "
         f"mean's error is {math.sqrt(n_fit / sur.n_seeds):.2f} x the data mean's"
-        + ("" if sur.n_seeds >= n_fit else f" (give at least {n_fit} --seeds to know it better)"))
+        # One model mean serves every comparison, so its error is shared by all of them: on the
+        # analytic stand-in's 20 null datasets with one model, 6 seeds against 5 fit specimens
+        # added an effect to 3 of 20, 12 seeds to 1 (docs/loop.md, "The null over 20 datasets")
+        + ("" if sur.n_seeds >= 2 * n_fit else
+           f" (give at least {2 * n_fit} --seeds, twice the fit specimens, to keep it from making false discoveries)"))
     stuck = list(base_fit.at_bound)
     for name in stuck:
         log(f"base parameter {name} is at a bound of its range: widen --free {name}=LO:HI; "
