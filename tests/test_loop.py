@@ -337,10 +337,10 @@ def test_planted_cortex_stiffness_with_measured_diameters(sims):
 
 
 @pytest.mark.xfail(strict=True, reason="issue 15, open: the cortex factor is fitted 2.1 (95 % interval "
-                   "1.3-2.7) against the planted 3, the base stiffness 5.1e7 against 4.61e7: the two "
-                   "trade along a ridge that the main-effects surrogate (no interaction) places by its "
-                   "design levels (with the range 4.0e7-4.4e7: 3.7 at 4.2e7), and the bootstrap does not "
-                   "count that surrogate error (docs/loop.md)")
+                   "1.3-2.7) against the planted 3, the base stiffness 5.0e7 against 4.61e7. Simulated with "
+                   "the 6 centre seeds, the truth fits best (chi2 2.2, the fitted point 6.8), but the "
+                   "surrogate, interpolating the chaotic rupture response linearly between the design levels "
+                   "1 and 4, rates it 23.6 against 15.3; the bootstrap does not count that error (docs/loop.md)")
 def test_planted_cortex_stiffness_interval_covers_the_truth(sims):
     rep = _loop(sims, _specimens(sims, planted="cortex_stiffness", give_diameter=True)).report
     _assert_covers(rep, "bond.cortex_stiffness_factor", 3.0)
