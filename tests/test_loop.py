@@ -421,11 +421,10 @@ def test_summary_statistics_loop(sims):
 
 
 def _write_exponent_tab(path, specimens, rng, speed_mm_s=0.5, rate_hz=200.0, pre_travel_mm=1.0, dwell_s=1.0):
-    """The specimens side by side as a Stable Micro Systems Exponent export: grams, CRLF, a dwell
-    at the start position, travel before the platen touches, and the return stroke; 0.01 N of
+    """The specimens side by side as a Stable Micro Systems Exponent export: a dwell at the
+    start position, travel before the platen touches, and the return stroke; 0.01 N of
     load-cell noise on every row (the specimens themselves are noise-free)."""
-    g0 = 9.80665
-    cols = []
+    records = {}
     for sp in specimens:
         step = speed_mm_s / rate_hz
         down = np.arange(0.0, pre_travel_mm + sp.displacement_mm[-1], step)
@@ -433,14 +432,8 @@ def _write_exponent_tab(path, specimens, rng, speed_mm_s=0.5, rate_hz=200.0, pre
         u = np.concatenate([np.zeros(int(dwell_s * rate_hz)), down, back])
         f = np.interp(u - pre_travel_mm, sp.displacement_mm, sp.force_N, left=0.0)
         f[u.size - back.size:] *= np.clip(1 - np.arange(1, back.size + 1) / 20, 0, 1)   # unloads at once
-        f = f + rng.normal(0.0, 0.01, f.size)
-        cols.append((f / g0 * 1000, u, np.arange(u.size) / rate_hz))
-    head = ["Test ID:\t" + "\t\t\t".join(sp.name for sp in specimens) + "\t\t",
-            "\t".join("Force (g)\tDistance (mm)\tTime (sec)" for _ in specimens)]
-    rows = []
-    for i in range(max(c[0].size for c in cols)):
-        rows.append("\t".join("\t".join(f"{v[i]:.4f}" for v in c) if i < c[0].size else "\t\t" for c in cols))
-    path.write_bytes(("\r\n".join(head + rows) + "\r\n").encode("cp1252"))
+        records[sp.name] = (f + rng.normal(0.0, 0.01, f.size), u, np.arange(u.size) / rate_hz)
+    syn.write_exponent_tab(path, records)
 
 
 def test_loop_reads_an_instrument_export_with_dwell_pre_travel_and_return_stroke(sims, tmp_path):

@@ -23,6 +23,7 @@ import numpy as np
 import pytest
 
 from tdem.cli import main
+from tdem.loop import synthetic as syn
 from tdem.measure import measured as m
 from tdem.measure.curve import find_rupture
 
@@ -65,20 +66,7 @@ SPECIMENS = {"Stalk 1": (17.0, 3.6, 5.0), "Stalk 2": (19.5, 3.2, 4.5), "Stalk 3"
 
 def write_exponent_tab(path, rng, repeated_names=False):
     recs = {n: record(k, dr, tr, rng) for n, (k, dr, tr) in SPECIMENS.items()}
-    names = list(recs)
-    if repeated_names:
-        head = ["\t".join(f"{n}\t{n}\t{n}" for n in names)]
-    else:
-        head = ["Test ID:\t" + "\t\t\t".join(names) + "\t\t"]
-    head.append("\t".join("Force (g)\tDistance (mm)\tTime (sec)" for _ in names))
-    rows = []
-    for i in range(max(r[0].size for r in recs.values())):
-        cells = []
-        for n in names:
-            t, u, f, _ = recs[n]
-            cells += ([f"{f[i] / G0 * 1000:.3f}", f"{u[i]:.4f}", f"{t[i]:.3f}"] if i < t.size else ["", "", ""])
-        rows.append("\t".join(cells))
-    path.write_bytes(("\r\n".join(head + rows) + "\r\n").encode("cp1252"))
+    syn.write_exponent_tab(path, {n: (f, u, t) for n, (t, u, f, _) in recs.items()}, repeated_names)
     return recs
 
 

@@ -60,6 +60,32 @@ def make_specimen(name: str, displacement_mm, force_N, rng: np.random.Generator,
                     geometry={"diameter_mm": diameter} if give_diameter else None)
 
 
+def write_exponent_tab(path, records, repeated_names: bool = False) -> Path:
+    """Records side by side as a Stable Micro Systems Exponent export, which
+    :func:`tdem.measure.measured.read_measured` reads: force in grams, distance in mm, time in
+    s, tab-separated, CRLF, cp1252. ``records`` maps each specimen's name to its (force N,
+    distance mm, time s) columns; a shorter record leaves its cells empty. The names head
+    their triple of columns after a ``Test ID:`` label, or (``repeated_names``) each name
+    heads all three of its columns, as other Exponent versions write them."""
+    from tdem.measure.measured import G0
+
+    names = list(records)
+    if repeated_names:
+        head = ["\t".join(f"{n}\t{n}\t{n}" for n in names)]
+    else:
+        head = ["Test ID:\t" + "\t\t\t".join(names) + "\t\t"]
+    head.append("\t".join("Force (g)\tDistance (mm)\tTime (sec)" for _ in names))
+    rows = []
+    for i in range(max(len(r[0]) for r in records.values())):
+        cells = []
+        for n in names:
+            f, u, t = records[n]
+            cells += ([f"{f[i] / G0 * 1000:.3f}", f"{u[i]:.4f}", f"{t[i]:.3f}"] if i < len(t) else ["", "", ""])
+        rows.append("\t".join(cells))
+    Path(path).write_bytes(("\r\n".join(head + rows) + "\r\n").encode("cp1252"))
+    return Path(path)
+
+
 def write_csv(path, spec: Specimen) -> Path:
     """One specimen as a two-column CSV that :func:`tdem.measure.measured.read_measured` reads."""
     from tdem.io import write_text
