@@ -154,7 +154,8 @@ def _assert_error_cut(rep):
 
 def _assert_covers(rep, key, truth):
     lo, hi = rep["parameters"][key]["bootstrap"]["interval"]
-    assert lo <= truth <= hi, (rep["parameters"][key]["value"], lo, hi)
+    # an open end is a parameter fitted at a bound of its range: a limit, not a size
+    assert None not in (lo, hi) and lo <= truth <= hi, (rep["parameters"][key]["value"], lo, hi)
 
 
 # --------------------------------------------------------------------------- cheap parts

@@ -357,6 +357,42 @@ def test_base_parameter_at_its_bound_blocks_attribution():
     assert ("sit at a bound" in rep["withheld"]) or ("simulated check disagrees" in rep["withheld"]), rep["withheld"]
 
 
+def test_a_chain_effect_fitted_at_its_cap_is_refitted_in_a_wider_range():
+    # A seating toe's range is capped at half the mean measured rupture displacement (here
+    # 1.62 mm). A 2.4 mm toe was fitted at the cap, 1.62 mm, with the cap as its size
+    # (2026-12-22, with the widening switched off); the loop doubles the cap before the
+    # null gate and the refit recovers the toe.
+    d_toe = 2.4
+    rep = run(specimens(chain=[(fx.SeatingToe(), {"d_toe_mm": d_toe})])).report
+    assert rep["effect"] == "seating_toe"
+    old, new = rep["widened_bounds"]["d_toe_mm"]
+    assert new > d_toe > old
+    p = rep["parameters"]["d_toe_mm"]
+    assert p["bounds"][1] == new and p["at_bound"] is None
+    assert abs(p["value"] - d_toe) <= 0.1 * d_toe
+    lo, hi = p["bootstrap"]["interval"]
+    assert lo <= d_toe <= hi, (p["value"], lo, hi)
+
+
+def test_an_effect_at_the_end_of_its_design_range_is_a_limit_with_an_open_interval(tmp_path):
+    # Cortex bonds 5 x stiffer with design levels 1 and 4: the factor is fitted at 4, the end
+    # of what the surrogate knows. Its basic-bootstrap interval used to collapse onto the
+    # bound (replicates lie below it, 2 x est - q lands above and is clipped); now the
+    # interval is the replicates' lower percentile and open above, and the report says the
+    # size is a lower limit and how to widen the design.
+    res = run(specimens(planted=["bond.cortex_stiffness_factor=5"]))
+    rep = rp.write_outputs(res, config(), tmp_path)
+    assert rep["effect"] == "cortex_stiffness"
+    p = rep["parameters"]["bond.cortex_stiffness_factor"]
+    assert p["at_bound"] == "upper" and p["value"] == pytest.approx(4.0)
+    lo, hi = p["bootstrap"]["interval"]
+    assert hi is None and 1.0 < lo < 4.0
+    md = (tmp_path / "report.md").read_text()
+    assert "bond.cortex_stiffness_factor is at the upper bound of its range (4 -)" in md
+    assert "--levels bond.cortex_stiffness_factor=" in md and ">= " in md
+    json.loads((tmp_path / "loop_report.json").read_text())   # strict JSON with the open end
+
+
 # --------------------------------------------------------------------------- the simulated check
 
 def test_effect_is_withdrawn_when_the_simulated_check_disagrees(monkeypatch, tmp_path):

@@ -17,7 +17,7 @@ quotes it for the winner.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Callable, Dict, List, Mapping, Optional, Sequence, Tuple
 
 from tdem.loop import effects as fx
@@ -38,11 +38,39 @@ class FreeParam:
     reference: float                 # effect absent (candidates) or the scene's value (base)
     levels: Tuple[float, ...] = ()   # surrogate design values besides ``reference`` (specimen only)
     description: str = ""
+    # chain parameters: how far the loop may move ``upper`` when a fit reaches it (the cap
+    # scales with the data; the limit is where the effect would explain the whole measurement)
+    upper_limit: float = math.nan
+
+    def bound_side(self, value: float, tol: float = 1e-3) -> Optional[str]:
+        """'lower' or 'upper' when ``value`` lies within ``tol`` of the range at that end, else None."""
+        span = self.upper - self.lower if self.upper > self.lower else 1.0
+        if value <= self.lower + tol * span:
+            return "lower"
+        if value >= self.upper - tol * span:
+            return "upper"
+        return None
+
+    def can_widen(self) -> bool:
+        return math.isfinite(self.upper_limit) and self.upper < self.upper_limit * (1 - 1e-9)
 
     def with_levels(self, levels: Sequence[float]) -> "FreeParam":
         vals = sorted({float(v) for v in levels} - {self.reference})
         lo, hi = min(vals + [self.reference]), max(vals + [self.reference])
         return FreeParam(self.name, self.unit, lo, hi, self.reference, tuple(vals), self.description)
+
+
+def widened(c: "Candidate", factor: float = 2.0) -> Tuple["Candidate", Dict[str, Tuple[float, float]]]:
+    """``c`` with every widenable upper bound moved ``factor`` x further (up to its limit), and
+    {parameter: (old upper, new upper)} of those moved."""
+    moved, ps = {}, []
+    for p in c.params:
+        if p.can_widen():
+            new = min(p.upper_limit, p.lower + factor * (p.upper - p.lower))
+            moved[p.name] = (p.upper, new)
+            p = replace(p, upper=new)
+        ps.append(p)
+    return replace(c, params=tuple(ps)), moved
 
 
 @dataclass(frozen=True)
@@ -147,15 +175,18 @@ def _chain_candidates(geo: SceneGeometry, d_ref: float, f_ref: float) -> List[Ca
             "measured curve lies right of the simulated one by F x compliance: the gap grows "
             "with force; lower apparent stiffness; rupture displacement larger by F_r x compliance, "
             "rupture force unchanged",
+            # limit: the frame would take the whole measured rupture displacement
             (FreeParam("compliance_mm_per_N", "mm/N", 0.0, c_max, 0.0, (),
-                       "1 / k_frame"),),
+                       "1 / k_frame", upper_limit=2 * c_max),),
             chain=frame_chain),
         Candidate(
             "seating_toe", KIND_CHAIN,
             "soft seating zone at first contact (roughness, out-of-round section)",
             "concave-up start up to d_toe, then a constant shift d_toe / 2 to the right; slope "
             "above the toe and rupture force unchanged",
-            (FreeParam("d_toe_mm", "mm", 0.0, 0.5 * d_ref, 0.0, (), "length of the soft zone"),),
+            # limit: a toe as long as the measured rupture displacement (it then shifts it by half)
+            (FreeParam("d_toe_mm", "mm", 0.0, 0.5 * d_ref, 0.0, (), "length of the soft zone",
+                       upper_limit=d_ref),),
             chain=toe_chain),
         Candidate(
             "diameter_scaling", KIND_CHAIN,

@@ -321,7 +321,9 @@ def _run_curve_loop(args, conf: dict, cfg: LoopConfig, out: Path) -> int:
         b = p.get("bootstrap") or {}
         iv = b.get("interval")
         print(f"  {k} = {p['value']:.4g} {p['unit']}"
-              + (f", 95 % interval {iv[0]:.4g} - {iv[1]:.4g} {p['unit']}" if iv else ""))
+              + (f", 95 % interval {rp.interval_text(iv)} {p['unit']}" if iv else "")
+              + (f" (at the {p['at_bound']} bound of its range)" if p.get("at_bound")
+                 and iv and None in iv else ""))
     if rep.get("leftover"):
         print(f"residual: {rep['leftover']['verdict']} (p = {rep['leftover']['null_p_value']:.3g})")
     print(f"wrote {', '.join(str(out / f) for f in rep['files'])}")

@@ -107,6 +107,13 @@ def bootstrap_parameters(obj: Objective, model: Model, fit: Fit, n_rep: int, rng
     and the correlation along the curve too. Interval: [2 x est - q_hi,
     2 x est - q_lo] of the refitted values (corrects a bias the replicates
     show), clipped to the bounds.
+
+    A parameter fitted at a bound of its range has no basic interval: its
+    replicates lie on one side of it, so 2 x est - q collapses onto the
+    bound (a toe at its cap got the interval 1.26-1.26 mm). Its interval is
+    then the replicates' percentile on the inner side and, at a bound that
+    is not where the effect is absent (a cap, or a design range the data
+    push against), open on the other: the value is a limit, not a size.
     """
     vals = {p.name: [] for p in model.params}
     for o in replicate_objectives(obj, fit.curve, n_rep, rng, truth_seed_deviations(obj, model, fit)):
@@ -119,8 +126,16 @@ def bootstrap_parameters(obj: Objective, model: Model, fit: Fit, n_rep: int, rng
         v = np.array(vals[p.name])
         est = fit.values[p.name]
         lo, hi = np.quantile(v, [a, 1.0 - a])
+        side = p.bound_side(est)
+        if side is None:
+            interval = [float(max(p.lower, 2 * est - hi)), float(min(p.upper, 2 * est - lo))]
+        else:
+            at = p.upper if side == "upper" else p.lower
+            closed = math.isclose(at, p.reference, rel_tol=1e-9, abs_tol=1e-12)
+            edge = float(at) if closed else None
+            interval = [float(lo), edge] if side == "upper" else [edge, float(hi)]
         out[p.name] = {"sd": float(v.std(ddof=1)), "bias": float(v.mean() - est),
-                       "interval": [float(max(p.lower, 2 * est - hi)), float(min(p.upper, 2 * est - lo))],
+                       "interval": interval, "at_bound": side,
                        "level": level, "replicates": int(n_rep)}
     return out
 
@@ -227,7 +242,8 @@ class CandidateJudge:
             "name": c.name, "kind": c.kind, "n_params": k,
             "parameters": {q.name: {"value": fit.values[q.name], "sd": fit.sd.get(q.name),
                                     "unit": q.unit, "absent_at": q.reference,
-                                    "bounds": [q.lower, q.upper]} for q in c.params},
+                                    "bounds": [q.lower, q.upper],
+                                    "at_bound": q.bound_side(fit.values[q.name])} for q in c.params},
             "base_parameters": {q.name: fit.values[q.name] for q in self.base.model.base},
             "chi2": fit.chi2, "delta_chi2": gain, "aic": aic, "delta_aic": self.base.aic - aic,
             "lr_p_value": p, "null_p_value": p_null, "holdout_chi2": fit.holdout_chi2, "cv_chi2": cv,

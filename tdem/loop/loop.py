@@ -413,6 +413,42 @@ def fit_base(cfg: LoopConfig, meas: MeasuredSet, des: Design, log) -> BaseStage:
     return BaseStage(obj, base_model, base_fit, zeroed_centre, stuck)
 
 
+WIDEN_ROUNDS = 3   # a capped chain parameter's range is doubled at most this often (and to its limit)
+
+
+def widen_capped_chain_effects(cands: List[cat.Candidate], models: Dict[str, Model], fits: Dict[str, Fit],
+                               obj: Objective, make_model, log) -> Dict[str, List[float]]:
+    """Move the cap of a measuring-chain parameter that its fit reached, and fit again.
+
+    A chain effect's range scales with the measured rupture point (a toe up
+    to half the mean rupture displacement); it is a guard, not knowledge. A
+    fit at the cap gives a size that is only a limit and an interval that
+    collapses onto it: fresh packings that rupture early put the cap at
+    1.255 mm, and a planted 1.2 mm toe was fitted 1.26 mm, interval 1.26-1.26.
+    Chain effects need no simulation, so the range is doubled (up to where
+    the effect would explain the whole measurement) before the null gate is
+    drawn, and the gate's replicates see the range the candidate is scored
+    with. ``cands``, ``models`` and ``fits`` are updated in place; returns
+    {parameter: [scene cap, cap used]}.
+    """
+    out: Dict[str, List[float]] = {}
+    for i, c in enumerate(cands):
+        if c.kind != cat.KIND_CHAIN:
+            continue
+        for _ in range(WIDEN_ROUNDS):
+            f = fits[c.name]
+            if not any(p.bound_side(f.values[p.name]) == "upper" and p.can_widen() for p in c.params):
+                break
+            c, moved = cat.widened(c)
+            cands[i], models[c.name] = c, make_model(c)
+            fits[c.name] = fit_model(models[c.name], obj)
+            for k, (old, new) in moved.items():
+                out.setdefault(k, [old, new])[1] = new
+                log(f"{c.name}: {k} was fitted at the cap {old:.4g} of its range; cap moved to {new:.4g}, fitted "
+                    f"{fits[c.name].values[k]:.4g}")
+    return out
+
+
 def run_loop(cfg: LoopConfig, specimens, log=print) -> LoopResult:
     """The whole loop on measured curves (``specimens``: objects with name, displacement_mm, force_N)."""
     t0 = time.perf_counter()
@@ -427,6 +463,8 @@ def run_loop(cfg: LoopConfig, specimens, log=print) -> LoopResult:
     rng = np.random.default_rng(cfg.null_seed)
     models = {c.name: Model(des.surrogate, des.base, c, trigger_N=meas.trigger_N) for c in des.candidates}
     fits: Dict[str, Fit] = {c.name: fit_model(models[c.name], bs.objective) for c in des.candidates}
+    widened = widen_capped_chain_effects(des.candidates, models, fits, bs.objective,
+                                         lambda c: Model(des.surrogate, des.base, c, trigger_N=meas.trigger_N), log)
     null = gt.null_gate(bs.objective, bs.model, bs.fit, [models[c.name] for c in des.candidates],
                         cfg.null_replicates, cfg.alpha, rng, log)
     judge = gt.CandidateJudge(cfg, meas.data, des.surrogate, bs, null)
@@ -434,6 +472,7 @@ def run_loop(cfg: LoopConfig, specimens, log=print) -> LoopResult:
     choice = gt.choose_winner(results, des.candidates, fits, des.base, bs.at_bound, judge.use_cv, log)
     left = gt.leftovers(cfg, bs, null, choice.winner, models, fits, des, meas.trigger_N, judge, rng, log)
     report = _curve_report(cfg, meas, des, bs, null, judge.cv_base, results, choice, left, fits, drop)
+    report["widened_bounds"] = widened
     final = fits[choice.winner.name] if choice.winner else None
     res = LoopResult(report, meas.data, meas.data.grid_mm, bs.fit, final, choice.winner,
                      meas.fit_idx, meas.hold_idx)

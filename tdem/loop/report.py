@@ -217,14 +217,47 @@ def _md_result(rep: dict) -> List[str]:
          "| --- | --- | --- | --- | --- | --- |"]
     for k, p in rep["parameters"].items():
         b = p.get("bootstrap") or {}
-        iv = b.get("interval")
         L.append(f"| {k} | {p['value']:.4g} | {_f(p['sd'])} | {_f(b.get('sd'))} | "
-                 f"{'-' if not iv else f'{iv[0]:.4g} - {iv[1]:.4g}'} | {p['unit']} |")
+                 f"{interval_text(b.get('interval'))} | {p['unit']} |")
+    L += _md_effect_bounds(rep)
     if rep.get("comparable_candidates"):
         L += ["", "Within 2 AIC units (comparable support; the cross-validated chi2 decided): "
               + ", ".join(rep["comparable_candidates"]) + "."]
     return L + ["", "Base parameters refitted with it: "
                 + ", ".join(f"{k} = {v:.4g}" for k, v in rep["refit_base_parameters"].items()), ""]
+
+
+def interval_text(iv) -> str:
+    """An interval as the report prints it; an open end (a parameter at a bound of its range)
+    reads as a limit: '>= 1.09', '<= 0.2'."""
+    if not iv:
+        return "-"
+    lo, hi = iv
+    if hi is None:
+        return f">= {lo:.4g} (open)"
+    if lo is None:
+        return f"<= {hi:.4g} (open)"
+    return f"{lo:.4g} - {hi:.4g}"
+
+
+def _md_effect_bounds(rep: dict) -> List[str]:
+    """The effect's parameters at a bound of their range, and chain caps the loop moved."""
+    L = []
+    kind = next((c["kind"] for c in rep.get("candidates", ()) if c["name"] == rep.get("effect")), None)
+    for k, p in rep["parameters"].items():
+        side = p.get("at_bound")
+        if side is None or math.isclose(p["bounds"][0 if side == "lower" else 1], p.get("absent_at", math.nan)):
+            continue
+        edge = p["bounds"][1 if side == "upper" else 0]
+        how = (f"add a design level beyond it (--levels {k}=...) and run again" if kind == "specimen"
+               else "this is the catalogue's limit for the effect, so it may stand in for another one")
+        L += ["", f"**{k} is at the {side} bound of its range ({edge:.4g} {p['unit']})**: its size is a "
+              f"{'lower' if side == 'upper' else 'upper'} limit, not a measurement, and its interval is "
+              f"open on that side; {how}."]
+    for k, (old, new) in (rep.get("widened_bounds") or {}).items():
+        L += ["", f"The fit reached the cap {old:.4g} of {k}, which scales with the measured rupture "
+              f"point; the loop moved it to {new:.4g} before the null gate."]
+    return L
 
 
 def _md_leftover(rep: dict) -> List[str]:
