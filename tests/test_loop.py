@@ -230,6 +230,26 @@ def test_surrogate_averages_paired_differences_over_level_seeds():
     assert np.allclose(sur.predict_runs({"k": 0.5}), [2.0 * grid, 2.2 * grid])
 
 
+def test_perturbed_surrogate_draws_each_level_within_the_standard_error_of_its_mean():
+    # three level seeds react to k = 1 by +1, +2 and +6 x grid: the response is their mean
+    # (+3 x grid) and its error the standard error of a mean of three, sd / sqrt(3) with
+    # sd the seeds' sample sd (ddof 1), here sqrt(7) x grid / sqrt(3); the reference stays 0
+    grid = np.linspace(0.1, 1.0, 10)
+    rows = [("k", 0.0, (1.0,), None)]
+    react = np.array([1.0, 2.0, 6.0])
+    curves = [(grid, grid)] * 3 + [(grid, (1.0 + r) * grid) for r in react]
+    sur = build_surrogate(grid, curves, 3, rows, level_seeds=3)
+    rng = np.random.default_rng(0)
+    draws = np.array([sur.perturbed(rng).predict({"k": 1.0}) for _ in range(4000)])
+    se = react.std(ddof=1) / np.sqrt(3) * grid
+    assert np.allclose(draws.mean(0), sur.predict({"k": 1.0}), atol=4 * se.max() / np.sqrt(4000))
+    assert np.allclose(draws.std(0), se, rtol=0.05)
+    assert np.allclose(sur.perturbed(rng).predict({"k": 0.0}), sur.centre)
+    # one level seed: no estimate of the error, the response is left as it is
+    one = build_surrogate(grid, curves[:4], 3, rows, level_seeds=1)
+    assert np.array_equal(one.perturbed(rng).predict({"k": 1.0}), one.predict({"k": 1.0}))
+
+
 def test_rupture_window_needs_the_fall_not_only_the_peak():
     from tdem.errors import DataError
 
@@ -337,11 +357,11 @@ def test_planted_cortex_stiffness_with_measured_diameters(sims):
     _assert_error_cut(rep)
 
 
-@pytest.mark.xfail(strict=True, reason="issue 15, open: the cortex factor is fitted 2.1 (95 % interval "
-                   "1.3-2.7) against the planted 3, the base stiffness 5.0e7 against 4.61e7. Simulated with "
-                   "the 6 centre seeds, the truth fits best (chi2 2.2, the fitted point 6.8), but the "
-                   "surrogate, interpolating the chaotic rupture response linearly between the design levels "
-                   "1 and 4, rates it 23.6 against 15.3; the bootstrap does not count that error (docs/loop.md)")
+@pytest.mark.xfail(strict=True, reason="issue 15, open: the cortex factor is fitted 2.12 against the planted 3. "
+                   "With the surrogate's level error in the bootstrap its interval is 1.03-2.95 (before 1.29-2.84); "
+                   "on the rng-6 draw it covers (1.18-3.07). Simulated with 6 seeds, points 0.1 apart in the "
+                   "factor score chi2 1.8 and 8.1, so the data do not pin it; a local design around the fit "
+                   "chased that noise and was not kept (docs/loop.md)")
 def test_planted_cortex_stiffness_interval_covers_the_truth(sims):
     rep = _loop(sims, _specimens(sims, planted="cortex_stiffness", give_diameter=True)).report
     _assert_covers(rep, "bond.cortex_stiffness_factor", 3.0)

@@ -7,7 +7,7 @@ residual is structured, and give each fitted parameter its interval.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
@@ -108,6 +108,14 @@ def bootstrap_parameters(obj: Objective, model: Model, fit: Fit, n_rep: int, rng
     2 x est - q_lo] of the refitted values (corrects a bias the replicates
     show), clipped to the bounds.
 
+    Each replicate refits on a surrogate whose parameter responses are drawn
+    within their own error (:meth:`CurveSurrogate.perturbed`): a design
+    level's response is the mean of two or three packings' reactions, and on
+    the mini scene those differ by as much as the effect near the rupture.
+    Without that error the cortex factor planted 3 x got 2.12 (1.29-2.84):
+    the surrogate rated the planted point chi2 23.6 where its simulation
+    scored 2.2 (docs/loop.md).
+
     A parameter fitted at a bound of its range has no basic interval: its
     replicates lie on one side of it, so 2 x est - q collapses onto the
     bound (a toe at its cap got the interval 1.26-1.26 mm). Its interval is
@@ -117,7 +125,8 @@ def bootstrap_parameters(obj: Objective, model: Model, fit: Fit, n_rep: int, rng
     """
     vals = {p.name: [] for p in model.params}
     for o in replicate_objectives(obj, fit.curve, n_rep, rng, truth_seed_deviations(obj, model, fit)):
-        f = fit_model(model, o, starts=[fit.values], light=True)
+        # each replicate refits on a surrogate drawn within its level seeds' error
+        f = fit_model(replace(model, surrogate=model.surrogate.perturbed(rng)), o, starts=[fit.values], light=True)
         for k, v in f.values.items():
             vals[k].append(v)
     out = {}

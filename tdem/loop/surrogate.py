@@ -27,8 +27,8 @@ the fitted model afterwards with a real simulation when asked
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from typing import Dict, List, Mapping, Sequence, Tuple
+from dataclasses import dataclass, field, replace
+from typing import Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -50,6 +50,20 @@ class ParamResponse:
     values: np.ndarray        # sorted design values including the reference
     deltas: np.ndarray        # (n_values, n_grid) force change from the centre, 0 at the reference
     reference: float
+    # (n_values, level_seeds, n_grid): each level seed's paired difference minus their mean
+    # (zero at the reference, None with one level seed): what the mean's own error is drawn from
+    deviations: Optional[np.ndarray] = None
+
+    def perturbed(self, rng: np.random.Generator) -> "ParamResponse":
+        """A draw of this response within its own error: each level's mean difference plus a
+        random combination of its seeds' deviations with the mean's covariance, sum_i w_i e_i,
+        w_i ~ N(0, 1 / (m (m - 1))). The deviations keep their shape along the curve (a
+        packing that breaks early moves the whole post-peak part of its difference)."""
+        if self.deviations is None:
+            return self
+        n, m, _ = self.deviations.shape
+        w = rng.standard_normal((n, m)) / np.sqrt(m * (m - 1))
+        return replace(self, deltas=self.deltas + np.einsum("nm,nmg->ng", w, self.deviations))
 
     def delta(self, x: float) -> np.ndarray:
         v = self.values
@@ -91,6 +105,12 @@ class CurveSurrogate:
     def predict(self, values: Mapping[str, float]) -> np.ndarray:
         """The mean curve over the packing seeds at ``values``."""
         return self.centre + self._delta(values)
+
+    def perturbed(self, rng: np.random.Generator) -> "CurveSurrogate":
+        """The surrogate with every parameter response drawn within its level seeds' error
+        (:meth:`ParamResponse.perturbed`); the centre runs are the same."""
+        return CurveSurrogate(self.grid_mm, self.centre_runs,
+                              {k: r.perturbed(rng) for k, r in self.responses.items()})
 
     def predict_runs(self, values: Mapping[str, float]) -> np.ndarray:
         """One curve per packing seed at ``values`` (n_seeds, n_grid): each seed's centre run
@@ -134,9 +154,12 @@ def build_surrogate(grid_mm, curves: Sequence[Tuple[np.ndarray, np.ndarray]], n_
     for name, ref, levels, _ in params:
         vals = [float(ref)] + [float(v) for v in levels]
         # paired differences, seed by seed, then their mean
-        rows = [np.zeros(grid.size)] + [np.mean([on_grid[k + m * j + i] - centre[i] for i in range(m)], axis=0)
-                                        for j in range(len(levels))]
+        diffs = np.array([[on_grid[k + m * j + i] - centre[i] for i in range(m)] for j in range(len(levels))])
+        diffs = diffs.reshape(len(levels), m, grid.size)
+        rows = np.concatenate([np.zeros((1, grid.size)), diffs.mean(axis=1)])
+        dev = np.concatenate([np.zeros((1, m, grid.size)), diffs - diffs.mean(axis=1, keepdims=True)])
         k += m * len(levels)
         order = np.argsort(vals)
-        sur.responses[name] = ParamResponse(name, np.array(vals)[order], np.array(rows)[order], float(ref))
+        sur.responses[name] = ParamResponse(name, np.array(vals)[order], rows[order], float(ref),
+                                            dev[order] if m > 1 else None)
     return sur
