@@ -374,6 +374,20 @@ def test_a_chain_effect_fitted_at_its_cap_is_refitted_in_a_wider_range():
     assert lo <= d_toe <= hi, (p["value"], lo, hi)
 
 
+def test_an_interval_stopped_by_a_chain_cap_is_redrawn_in_a_wider_range():
+    # A 1.35 mm toe is fitted 1.37 mm, inside its cap of 1.45 mm, but its replicates reached
+    # the cap and the interval ended there (fresh mini packings: 1.16 mm, interval 1.09-1.225,
+    # the cap). The fit stays; the replicates are drawn again with the cap doubled.
+    d_toe = 1.35
+    rep = run(specimens(chain=[(fx.SeatingToe(), {"d_toe_mm": d_toe})])).report
+    p = rep["parameters"]["d_toe_mm"]
+    assert not rep["widened_bounds"] and p["at_bound"] is None
+    cap = p["bounds"][1]
+    assert p["bootstrap"]["widened_to"] > cap
+    lo, hi = p["bootstrap"]["interval"]
+    assert hi > cap and lo <= d_toe <= hi, (p["value"], lo, hi, cap)
+
+
 def test_an_effect_at_the_end_of_its_design_range_is_a_limit_with_an_open_interval(tmp_path):
     # Cortex bonds 5 x stiffer with design levels 1 and 4: the factor is fitted at 4, the end
     # of what the surrogate knows. Its basic-bootstrap interval used to collapse onto the

@@ -149,6 +149,33 @@ def bootstrap_parameters(obj: Objective, model: Model, fit: Fit, n_rep: int, rng
     return out
 
 
+def _intervals_inside_caps(obj: Objective, model: Model, fit: Fit, n_rep: int, rng: np.random.Generator,
+                           rounds: int = 3) -> Dict[str, dict]:
+    """:func:`bootstrap_parameters`, with a measuring-chain cap that clips an interval moved.
+
+    A chain parameter's cap scales with the data (:func:`tdem.loop.loop.widen_capped_chain_effects`
+    moves it when the fit reaches it). A fit just inside it can still have its
+    replicates stopped there: on fresh packings a planted 1.2 mm toe was fitted
+    1.16 mm with the interval 1.09-1.225 mm, the cap. The fit stays; the
+    replicates get the doubled range (``widened_to`` records it)."""
+    out = bootstrap_parameters(obj, model, fit, n_rep, rng)
+    moved: Dict[str, float] = {}
+    for _ in range(rounds):
+        c = model.candidate
+        if c is None or isinstance(c, (tuple, list)) or c.kind != cat.KIND_CHAIN:
+            break
+        if not any(p.can_widen() and out[p.name]["interval"][1] is not None
+                   and out[p.name]["interval"][1] >= p.upper - 1e-3 * (p.upper - p.lower) for p in c.params):
+            break
+        c, step = cat.widened(c)
+        model = replace(model, candidate=c)
+        moved.update({k: new for k, (_, new) in step.items()})
+        out = bootstrap_parameters(obj, model, fit, n_rep, rng)
+    for k, new in moved.items():
+        out[k]["widened_to"] = new
+    return out
+
+
 def _p_value(null: np.ndarray, observed: float) -> float:
     """Share of the null at or above ``observed``, counting the observation itself."""
     return float((1 + np.sum(null >= observed)) / (1 + null.size))
@@ -326,7 +353,7 @@ def leftovers(cfg, bs: "BaseStage", null: NullGate, winner: Optional[cat.Candida
     if winner is None:
         return Leftovers(base_leftover(bs.fit.chi2, null.p_structured, cfg.alpha))
     final, obj = fits[winner.name], bs.objective
-    intervals = bootstrap_parameters(obj, models[winner.name], final, cfg.null_replicates, rng)
+    intervals = _intervals_inside_caps(obj, models[winner.name], final, cfg.null_replicates, rng)
     rest = [c for c in des.candidates if c.name != winner.name]
     alt = [Model(des.surrogate, des.base, (winner, c), trigger_N=trigger_N) for c in rest]
     chi_w, gains_w = null_improvements(obj, models[winner.name], final, alt, cfg.null_replicates, rng)

@@ -254,6 +254,11 @@ def _md_effect_bounds(rep: dict) -> List[str]:
         L += ["", f"**{k} is at the {side} bound of its range ({edge:.4g} {p['unit']})**: its size is a "
               f"{'lower' if side == 'upper' else 'upper'} limit, not a measurement, and its interval is "
               f"open on that side; {how}."]
+    for k, p in rep["parameters"].items():
+        wide = (p.get("bootstrap") or {}).get("widened_to")
+        if wide:
+            L += ["", f"The replicates of {k} reached the cap {p['bounds'][1]:.4g} of its range; its interval "
+                  f"was drawn with the cap moved to {wide:.4g} (the fit is inside the cap)."]
     for k, (old, new) in (rep.get("widened_bounds") or {}).items():
         L += ["", f"The fit reached the cap {old:.4g} of {k}, which scales with the measured rupture "
               f"point; the loop moved it to {new:.4g} before the null gate."]
