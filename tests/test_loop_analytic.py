@@ -146,6 +146,22 @@ def test_no_effect_writes_a_complete_report(tmp_path):
 
 # --------------------------------------------------------------------------- one zero
 
+def test_default_centre_seeds_are_twice_the_fit_specimens():
+    # issue 15: three centre seeds against five fit specimens gave false discoveries (the model
+    # mean's error is shared by every comparison); without --seeds the loop takes 2 x 5 = 10
+    from tdem.errors import DataError
+
+    logs = []
+    rep = lp.run_loop(config(seeds=None, null_replicates=20), specimens(), log=logs.append).report
+    assert rep["seeds"] == list(range(1, 11))
+    assert rep["null_gate"]["centre_seeds"] == 10 and rep["null_gate"]["fit_specimens"] == 5
+    assert rep["null_gate"]["model_mean_error_over_data_mean_error"] == pytest.approx(np.sqrt(5 / 10))
+    assert any("centre seeds 1-10: twice the 5 fit specimens" in str(m) for m in logs)
+    assert lp.with_centre_seeds(config(seeds=None), 1, print).seeds == (1, 2, 3)   # at least 3
+    with pytest.raises(DataError, match="level_seeds = 5: more than the 4 centre seeds"):
+        lp.with_centre_seeds(config(seeds=None, level_seeds=5), 2, print)
+
+
 def test_model_and_data_share_the_trigger_zero():
     # the same trigger force on both: a curve starts where it crosses it, whatever the platen
     # travel before contact. Sampled every 0.04 mm (151 rows, fewer than the 200 bins, so the
@@ -672,7 +688,7 @@ def test_cli_and_api_share_the_loop_defaults_and_a_loop_file_sets_workers(tmp_pa
     for f in dataclasses.fields(lp.LoopConfig):
         if f.name not in given:
             assert getattr(cli, f.name) == getattr(api, f.name), f.name
-    assert (api.workers, api.verify_runs) == (2, 1)
+    assert (api.workers, api.verify_runs) == (2, 2)
     # the cache: sim_cache in the output folder (the API, without one, in the working folder)
     assert Path(cli.cache_dir) == out / lp.CACHE_FOLDER == lp.default_cache_dir(out)
     assert api.cache_dir is None and lp.default_cache_dir() == Path(lp.CACHE_FOLDER)

@@ -12,7 +12,7 @@ import dataclasses
 from pathlib import Path
 
 from tdem.errors import DataError
-from tdem.loop.config import LOOP_FILE_KEYS, LoopConfig
+from tdem.loop.config import LOOP_FILE_KEYS, MIN_CENTRE_SEEDS, LoopConfig
 from tdem.measure.cli import parse_trigger
 from tdem.measure.curve import TRIGGER_FRACTION, bin_curve
 
@@ -40,7 +40,7 @@ def register(subparsers) -> None:
     p.add_argument("--effects", metavar="A,B,...", help="candidates to try (default: all)")
     p.add_argument("--levels", action="append", default=[], metavar="KEY=V1,V2",
                    help="surrogate design levels of an in-specimen scene key (repeatable)")
-    p.add_argument("--seeds", metavar="S1,S2,...", help="packing seeds at the surrogate centre (default 1,2,3)")
+    p.add_argument("--seeds", metavar="S1,S2,...", help="packing seeds at the surrogate centre (default 1..N, N twice the fit specimens, at least 3)")
     p.add_argument("--level-seeds", type=int, metavar="N",
                    help="run every surrogate design level with the first N seeds and average the paired "
                         "differences (default 2, or fewer when there are fewer --seeds)")
@@ -151,7 +151,7 @@ def run_loop_cli(args) -> int:
     cfg = lp.LoopConfig(
         scene_path=args.scene, free=free,
         candidates=args.effects.split(",") if args.effects else conf.get("effects"),
-        levels=levels, seeds=tuple(seeds), level_seeds=level_seeds,
+        levels=levels, seeds=seeds, level_seeds=level_seeds,
         cross_validate=not args.no_cross_validate and _setting(None, conf, "cross_validate", bool, where),
         holdout=_setting(args.holdout, conf, "holdout", int, where),
         alpha=_setting(args.alpha, conf, "alpha", float, where),
@@ -232,21 +232,23 @@ def _levels(args, conf: dict) -> dict:
 
 def _seeds(args, conf: dict, where: str):
     """The packing seeds at the surrogate centre and how many of them run at each level."""
-    seeds = list(conf.get("seeds", _default("seeds")))
+    seeds = conf.get("seeds", _default("seeds"))
     if args.seeds:
         try:
             seeds = [int(x) for x in args.seeds.split(",")]
         except ValueError:
             raise DataError(f"--seeds {args.seeds!r}: expected integers, e.g. 1,2,3") from None
-    if len(seeds) < 2:
+    if seeds is not None and len(seeds) < 2:
         raise DataError("--seeds: give at least two packing seeds (their spread is the model's scatter)")
+    # without seeds the loop takes twice the fit specimens (at least MIN_CENTRE_SEEDS)
+    n_seeds = len(seeds) if seeds is not None else MIN_CENTRE_SEEDS
     level_seeds = (args.level_seeds if args.level_seeds is not None
                    else _setting(None, conf, "level_seeds", int, where) if "level_seeds" in conf
-                   else min(_default("level_seeds"), len(seeds)))
-    if not 1 <= level_seeds <= len(seeds):
+                   else min(_default("level_seeds"), n_seeds))
+    if not 1 <= level_seeds <= n_seeds:
         raise DataError(f"--level-seeds {level_seeds}: must lie between 1 and the number of --seeds "
-                        f"({len(seeds)})")
-    return seeds, level_seeds
+                        f"({n_seeds}{'' if seeds is not None else ', the fewest the default gives'})")
+    return (tuple(seeds) if seeds is not None else None), level_seeds
 
 
 def _summary_source(args, has_stats: bool):

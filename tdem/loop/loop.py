@@ -46,6 +46,7 @@ the stages in order: :func:`prepare_measured`, :func:`simulate_design`,
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -57,7 +58,7 @@ from tdem.errors import DataError
 from tdem.loop import catalogue as cat
 from tdem.loop import gate as gt
 from tdem.loop import summary as sm
-from tdem.loop.config import LoopConfig, default_cache_dir
+from tdem.loop.config import MIN_CENTRE_SEEDS, LoopConfig, centre_seeds, default_cache_dir
 from tdem.loop.curves import CurveSet, cell_means, contact_zeroed, errors, scalar_residuals, scalars
 from tdem.loop.effects import estimate_noise_sd
 from tdem.loop.fit import Fit, Model, Objective, adequate, fit_model
@@ -157,8 +158,24 @@ def design(cfg: LoopConfig, cands: Sequence[cat.Candidate]):
     return base, rows, design_overrides(common, cfg.seeds, rows, cfg.level_seeds)
 
 
+def with_centre_seeds(cfg: LoopConfig, n_fit: int, log) -> LoopConfig:
+    """``cfg`` with its centre seeds: as given, or twice the fit specimens (:func:`centre_seeds`)."""
+    if cfg.seeds is not None:
+        return cfg
+    seeds = centre_seeds(n_fit)
+    if cfg.level_seeds > len(seeds):
+        raise DataError(f"level_seeds = {cfg.level_seeds}: more than the {len(seeds)} centre seeds; "
+                        f"give --seeds or fewer --level-seeds")
+    log(f"centre seeds 1-{len(seeds)}: twice the {n_fit} fit specimens (at least {MIN_CENTRE_SEEDS}), so the "
+        f"model mean is known better than the data mean; --seeds sets them")
+    return dataclasses.replace(cfg, seeds=seeds)
+
+
 def design_runs(cfg: LoopConfig) -> List[List[str]]:
-    """Override sets the loop will simulate for ``cfg`` (to warm a cache in one parallel batch)."""
+    """Override sets the loop will simulate for ``cfg`` (to warm a cache in one parallel batch;
+    ``cfg.seeds`` must be given)."""
+    if cfg.seeds is None:
+        raise ValueError("design_runs needs cfg.seeds (the default follows the specimens)")
     _, geo = loading_stop_mm(cfg.scene_path, cfg.base_overrides)
     return design(cfg, select_candidates(cfg, geo, 1.0, 1.0))[2]
 
@@ -454,6 +471,7 @@ def run_loop(cfg: LoopConfig, specimens, log=print) -> LoopResult:
     t0 = time.perf_counter()
     stop_mm, geo, drop = loop_scene(cfg.scene_path, cfg.base_overrides)
     meas = prepare_measured(cfg, specimens, stop_mm, geo, drop, log)
+    cfg = with_centre_seeds(cfg, len(meas.fit_idx), log)
     # the model is fitted to the fit set's mean curve: the mean response at the fit set's aspects
     fit_aspects = None if meas.aspects is None else [meas.aspects[i] for i in meas.fit_idx]
     des = simulate_design(cfg, geo, meas.data.grid_mm, *meas.mean_rupture(), log, aspects=fit_aspects)
@@ -585,6 +603,8 @@ def run_summary_loop(cfg: LoopConfig, summary, log=print) -> dict:
     t0 = time.perf_counter()
     stop_mm, geo, drop = loop_scene(cfg.scene_path, cfg.base_overrides)
     targets = sm.summary_targets(summary)
+    # every specimen behind the statistics is a fit specimen (there is no held-out set)
+    cfg = with_centre_seeds(cfg, targets["rupture_force_N"][2], log)
     grid = np.linspace(0.95 * stop_mm / cfg.n_grid, 0.95 * stop_mm, cfg.n_grid)
     f_r = targets["rupture_force_N"][0]
     d_r = targets.get("rupture_displacement_mm", (0.5 * stop_mm,))[0]
