@@ -250,6 +250,21 @@ def test_perturbed_surrogate_draws_each_level_within_the_standard_error_of_its_m
     assert np.array_equal(one.perturbed(rng).predict({"k": 1.0}), one.predict({"k": 1.0}))
 
 
+def test_an_extended_response_continues_its_last_segment_and_a_fit_holds_it_flat():
+    # levels 0 (reference), 1 and 3 with reactions 0, +2 and +3 x grid: past 3 the last
+    # segment's slope (0.5 per unit) continues, so 4 gives +3.5 and 5 (the extension's end)
+    # +4 x grid, beyond it the response holds; without the extension 4 reads as 3
+    grid = np.linspace(0.1, 1.0, 10)
+    rows = [("k", 0.0, (1.0, 3.0), None)]
+    curves = [(grid, grid)] + [(grid, (1.0 + r) * grid) for r in (2.0, 3.0)]
+    sur = build_surrogate(grid, curves, 1, rows)
+    wide = sur.extended({"k": 5.0})
+    assert np.allclose(wide.predict({"k": 4.0}) - sur.centre, 3.5 * grid)
+    assert np.allclose(wide.predict({"k": 6.0}) - sur.centre, 4.0 * grid)
+    assert np.allclose(wide.predict({"k": 2.0}), sur.predict({"k": 2.0}))
+    assert np.allclose(sur.predict({"k": 4.0}) - sur.centre, 3.0 * grid)
+
+
 def test_rupture_window_needs_the_fall_not_only_the_peak():
     from tdem.errors import DataError
 

@@ -423,6 +423,25 @@ def test_an_effect_at_the_end_of_its_design_range_is_a_limit_with_an_open_interv
     json.loads((tmp_path / "loop_report.json").read_text())   # strict JSON with the open end
 
 
+def test_a_fit_near_the_end_of_its_design_range_has_replicates_that_go_past_it(tmp_path):
+    # Cortex x 3 on one of the coverage study's datasets (docs/loop_cases/analytic_cases.py,
+    # dataset 6 with its own model seeds): fitted 3.73 of a design range 1-4. Its replicates
+    # were stopped at 4, so 2 x est - q_hi put the interval at 3.46-4, which misses 3. Now they
+    # may go past the last level along its slope; the lower end comes from their real spread
+    # and the upper end, past any simulated level, is open.
+    specs = specimens(planted=["bond.cortex_stiffness_factor=3"], seeds=range(47, 53), rng_seed=106)
+    cfg = config(null_replicates=60, levels={}, seeds=tuple(range(1121, 1131)))
+    res = lp.run_loop(cfg, specs, log=lambda *a: None)
+    rep = rp.write_outputs(res, cfg, tmp_path)
+    assert rep["effect"] == "cortex_stiffness"
+    p = rep["parameters"]["bond.cortex_stiffness_factor"]
+    assert p["at_bound"] is None and 3.3 < p["value"] < 4.0
+    b = p["bootstrap"]
+    assert b["past_range"] == "upper" and b["interval"][1] is None
+    assert b["interval"][0] < 3.0 < 2 * p["value"] - 4.0      # the old lower end would miss 3
+    assert "reaches past the last design level" in (tmp_path / "report.md").read_text()
+
+
 # --------------------------------------------------------------------------- the simulated check
 
 def test_effect_is_withdrawn_when_the_simulated_check_disagrees(monkeypatch, tmp_path):

@@ -27,6 +27,7 @@ sys.path.insert(0, str(ROOT))
 import test_loop_analytic as t  # noqa: E402
 from tdem.loop import effects as fx  # noqa: E402
 from tdem.loop import loop as lp  # noqa: E402
+from tdem.loop import report as rp  # noqa: E402
 
 
 CASES = [
@@ -51,7 +52,7 @@ def dataset(k, kw):
     return t.specimens(seeds=seeds, rng_seed=100 + k, **kw)
 
 
-OPTIONS = {"levels": {}, "seeds": (1, 2, 3, 4, 5, 6), "vary_model_seeds": False, "alpha": 0.05}
+OPTIONS = {"levels": {}, "seeds": (1, 2, 3, 4, 5, 6), "vary_model_seeds": False, "alpha": 0.05, "level_seeds": 2}
 
 
 def run(specs, B, k=0):
@@ -62,7 +63,8 @@ def run(specs, B, k=0):
     seeds = OPTIONS["seeds"]
     if OPTIONS["vary_model_seeds"]:
         seeds = tuple(s + 1000 + 20 * k for s in seeds)
-    cfg = t.config(null_replicates=B, levels=OPTIONS["levels"], seeds=seeds, alpha=OPTIONS["alpha"])
+    cfg = t.config(null_replicates=B, levels=OPTIONS["levels"], seeds=seeds, alpha=OPTIONS["alpha"],
+                   level_seeds=OPTIONS["level_seeds"])
     return lp.run_loop(cfg, specs, log=lambda *a: None).report
 
 
@@ -72,8 +74,7 @@ def describe(rep):
         return "nothing", why
     out = []
     for k, p in rep["parameters"].items():
-        iv = p["bootstrap"]["interval"]
-        out.append(f"{k} = {p['value']:.3g} ({iv[0]:.3g} - {iv[1]:.3g}) {p['unit']}")
+        out.append(f"{k} = {p['value']:.3g} ({rp.interval_text(p['bootstrap']['interval'])}) {p['unit']}")
     extra = f"; second: {rep['second_effect']['name']}" if rep.get("second_effect") else ""
     return rep["effect"], "; ".join(out) + extra + f"; residual: {rep['leftover']['verdict']}"
 
@@ -90,9 +91,10 @@ def main():
     ap.add_argument("--test-levels", action="store_true",
                     help="the tests' fewer design levels instead of the catalogue's")
     ap.add_argument("--alpha", type=float, default=0.05, help="significance level of the null gate")
+    ap.add_argument("--level-seeds", type=int, default=2, help="seeds run at each design level (default 2)")
     a = ap.parse_args()
     OPTIONS.update(levels=t.LEVELS if a.test_levels else {}, seeds=tuple(range(1, a.model_seeds + 1)),
-                   vary_model_seeds=a.vary_model_seeds, alpha=a.alpha)
+                   vary_model_seeds=a.vary_model_seeds, alpha=a.alpha, level_seeds=a.level_seeds)
     t0 = time.perf_counter()
     print("| planted | named (dataset 0) | size, 95 % interval (dataset 0) | named right / covered over datasets |")
     print("| --- | --- | --- | --- |")
@@ -104,7 +106,11 @@ def main():
         for k in range(n):
             rep = run(dataset(k, kw), a.replicates, k)
             top = max(rep["candidates"], key=lambda c: c["delta_chi2"])
-            best_p.append(f"{k}: {rep['effect'] or '-'} (best {top['name']} p {top['null_p_value']:.2g})")
+            size = ""
+            if truth and rep["effect"] == truth_name:
+                q = rep["parameters"][truth[0]]
+                size = f" {q['value']:.3g} ({rp.interval_text(q['bootstrap']['interval'])})"
+            best_p.append(f"{k}: {rep['effect'] or '-'}{size} (best {top['name']} p {top['null_p_value']:.2g})")
             if first is None:
                 first = describe(rep)
             if truth_name is None and label == "nothing":
@@ -114,14 +120,15 @@ def main():
             elif truth:
                 if rep["effect"] == truth_name:
                     named += 1
-                    lo, hi = rep["parameters"][truth[0]]["bootstrap"]["interval"]
-                    covered += lo <= truth[1] <= hi
+                    covered += rp.covers(rep["parameters"][truth[0]]["bootstrap"]["interval"], truth[1])
         if label == "nothing":
             tally = f"nothing added in {named} of {n}" + (f"; added: {', '.join(false)}" if false else "")
         elif truth:
             tally = f"{named} of {n} named, {covered} of {named} intervals cover {truth[1]:g}"
         else:
             tally = "-"
+        if first is None:
+            continue   # --null 0: the null case skipped
         print(f"| {label} | {first[0]} | {first[1]} | {tally} |", flush=True)
         print("    per dataset, effect added and the largest gain's null p: " + "; ".join(best_p), file=sys.stderr,
               flush=True)

@@ -23,6 +23,7 @@ sys.path.insert(0, str(ROOT))
 import test_loop as t  # noqa: E402
 from tdem.loop import effects as fx  # noqa: E402
 from tdem.loop import loop as lp  # noqa: E402
+from tdem.loop import report as rp  # noqa: E402
 
 CASES = [
     ("nothing", "none", (), None, {}),
@@ -68,12 +69,10 @@ def main():
             rep = lp.run_loop(cfg, specs, log=lambda *x: None).report
             size, cov = "-", "-"
             if rep["effect"]:
-                size = "; ".join(f"{k} = {p['value']:.3g} ({p['bootstrap']['interval'][0]:.3g} - "
-                                 f"{p['bootstrap']['interval'][1]:.3g}) {p['unit']}"
-                                 for k, p in rep["parameters"].items())
+                size = "; ".join(f"{k} = {p['value']:.3g} ({rp.interval_text(p['bootstrap']['interval'])}) "
+                                 f"{p['unit']}" for k, p in rep["parameters"].items())
                 if truth and rep["effect"] == truth[0]:
-                    lo, hi = rep["parameters"][truth[1]]["bootstrap"]["interval"]
-                    cov = "yes" if lo <= truth[2] <= hi else "no"
+                    cov = "yes" if rp.covers(rep["parameters"][truth[1]]["bootstrap"]["interval"], truth[2]) else "no"
             named = rep["effect"] or ("nothing (" + rep["withheld"] + ")" if rep.get("withheld") else "nothing")
             if rep.get("second_effect"):
                 named += f" + {rep['second_effect']['name']}"

@@ -30,6 +30,7 @@ sys.path.insert(0, str(ROOT))
 import test_loop as t  # noqa: E402
 from tdem.loop import effects as fx  # noqa: E402
 from tdem.loop import loop as lp  # noqa: E402
+from tdem.loop import report as rp  # noqa: E402
 from tdem.loop import synthetic as syn  # noqa: E402
 
 
@@ -44,8 +45,8 @@ def _row(rep, d):
            "size": "-", "covers": "-", "within_20": "-", "error_cut": "-"}
     if rep["effect"] == "seating_toe":
         p = rep["parameters"]["d_toe_mm"]
-        lo, hi = p["bootstrap"]["interval"]
-        row.update(size=f"{p['value']:.3g} ({lo:.3g} - {hi:.3g})", covers=lo <= d <= hi,
+        iv = p["bootstrap"]["interval"]
+        row.update(size=f"{p['value']:.3g} ({rp.interval_text(iv)})", covers=rp.covers(iv, d),
                    within_20=abs(p["value"] - d) <= 0.2 * d)
         b, a = rep["error_before"]["fit"], rep["error_after"]["fit"]
         row["error_cut"] = bool(a["curve_nrmse"] < b["curve_nrmse"] and toe["holdout_chi2"] < rep["base"]["holdout_chi2"]

@@ -116,6 +116,17 @@ def bootstrap_parameters(obj: Objective, model: Model, fit: Fit, n_rep: int, rng
     the surrogate rated the planted point chi2 23.6 where its simulation
     scored 2.2 (docs/loop.md).
 
+    The replicates of a specimen effect may go past the last design level (the
+    response continued along its last segment, :func:`_past_design_range`, half
+    a range further, one or two ranges when their upper quantile reaches that):
+    stopped there, a fit near the end had its replicates piled on the bound,
+    and 2 x est - q_hi put the lower end at 2 x est - bound (the analytic
+    stand-in's cortex x 3 fitted 3.73 got 3.46-4, three of nine such misses).
+    An upper end past the last level is left open (``past_range``): no
+    simulation bounds the parameter there. A fit at the last level keeps the
+    basic lower end (its replicates are no longer piled on the bound), open
+    above.
+
     A parameter fitted at a bound of its range has no basic interval: its
     replicates lie on one side of it, so 2 x est - q collapses onto the
     bound (a toe at its cap got the interval 1.26-1.26 mm). Its interval is
@@ -123,30 +134,72 @@ def bootstrap_parameters(obj: Objective, model: Model, fit: Fit, n_rep: int, rng
     is not where the effect is absent (a cap, or a design range the data
     push against), open on the other: the value is a limit, not a size.
     """
-    vals = {p.name: [] for p in model.params}
-    for o in replicate_objectives(obj, fit.curve, n_rep, rng, truth_seed_deviations(obj, model, fit)):
-        # each replicate refits on a surrogate drawn within its level seeds' error
-        f = fit_model(replace(model, surrogate=model.surrogate.perturbed(rng)), o, starts=[fit.values], light=True)
-        for k, v in f.values.items():
-            vals[k].append(v)
-    out = {}
+    seeds = truth_seed_deviations(obj, model, fit)
     a = 0.5 * (1.0 - level)
+    for fraction in PAST_RANGE_FRACTIONS:
+        wide, extended = _past_design_range(model, fraction)
+        vals = {p.name: [] for p in model.params}
+        for o in replicate_objectives(obj, fit.curve, n_rep, rng, seeds):
+            # each replicate refits on a surrogate drawn within its level seeds' error
+            f = fit_model(replace(wide, surrogate=wide.surrogate.perturbed(rng)), o, starts=[fit.values],
+                          light=True)
+            for k, v in f.values.items():
+                vals[k].append(v)
+        # replicates piled on the extension's end would set the lower end too high: go further
+        piled = [k for k, top in extended.items() if np.quantile(vals[k], 1.0 - a) >= top - 1e-6 * abs(top)]
+        if not piled:
+            break
+    out = {}
     for p in model.params:
         v = np.array(vals[p.name])
         est = fit.values[p.name]
         lo, hi = np.quantile(v, [a, 1.0 - a])
         side = p.bound_side(est)
-        if side is None:
-            interval = [float(max(p.lower, 2 * est - hi)), float(min(p.upper, 2 * est - lo))]
+        past = None
+        if side is None or (side == "upper" and p.name in extended):
+            # replicates that may pass the last level are not piled on it: the basic lower end
+            # holds at the last level too (continuous with a fit just inside it)
+            top = 2 * est - lo
+            if p.name in extended and (side == "upper" or top > p.upper):
+                past = "upper"     # past the last simulated level: no simulation bounds it there
+            interval = [float(max(p.lower, 2 * est - hi)), None if past else float(min(p.upper, top))]
         else:
             at = p.upper if side == "upper" else p.lower
             closed = math.isclose(at, p.reference, rel_tol=1e-9, abs_tol=1e-12)
             edge = float(at) if closed else None
             interval = [float(lo), edge] if side == "upper" else [edge, float(hi)]
         out[p.name] = {"sd": float(v.std(ddof=1)), "bias": float(v.mean() - est),
-                       "interval": interval, "at_bound": side,
+                       "interval": interval, "at_bound": side, "past_range": past,
                        "level": level, "replicates": int(n_rep)}
     return out
+
+
+# how far past its last level a replicate may take an effect, in ranges: the next is tried when
+# the replicates' upper quantile reaches the end (a fit at the end of a range the data hardly bound)
+PAST_RANGE_FRACTIONS = (0.5, 1.0, 2.0)
+
+
+def _past_design_range(model: Model, fraction: float) -> Tuple[Model, Dict[str, float]]:
+    """``model`` with each specimen effect whose range ends at a design level (not where the
+    effect is absent) allowed ``fraction`` of its range further, its response continued
+    linearly, and {parameter: its new upper bound}."""
+    uppers, cands = {}, []
+    for c in model.candidates:
+        if c.kind == cat.KIND_SPECIMEN:
+            ps = []
+            for p in c.params:
+                r = model.surrogate.responses.get(p.name)
+                if (r is not None and not math.isclose(p.upper, p.reference, rel_tol=1e-9, abs_tol=1e-12)
+                        and math.isclose(p.upper, float(r.values[-1]), rel_tol=1e-9)):
+                    uppers[p.name] = p.upper + fraction * (p.upper - p.lower)
+                    p = replace(p, upper=uppers[p.name])
+                ps.append(p)
+            c = replace(c, params=tuple(ps))
+        cands.append(c)
+    if not uppers:
+        return model, uppers
+    cand = cands[0] if not isinstance(model.candidate, (tuple, list)) else tuple(cands)
+    return replace(model, candidate=cand, surrogate=model.surrogate.extended(uppers)), uppers
 
 
 def _intervals_inside_caps(obj: Objective, model: Model, fit: Fit, n_rep: int, rng: np.random.Generator,

@@ -240,6 +240,12 @@ def interval_text(iv) -> str:
     return f"{lo:.4g} - {hi:.4g}"
 
 
+def covers(iv, truth: float) -> bool:
+    """Whether the interval holds ``truth``; an open end (a limit) is unbounded on its side."""
+    lo, hi = iv
+    return (lo is None or lo <= truth) and (hi is None or truth <= hi)
+
+
 def _md_effect_bounds(rep: dict) -> List[str]:
     """The effect's parameters at a bound of their range, and chain caps the loop moved."""
     L = []
@@ -254,6 +260,11 @@ def _md_effect_bounds(rep: dict) -> List[str]:
         L += ["", f"**{k} is at the {side} bound of its range ({edge:.4g} {p['unit']})**: its size is a "
               f"{'lower' if side == 'upper' else 'upper'} limit, not a measurement, and its interval is "
               f"open on that side; {how}."]
+    for k, p in rep["parameters"].items():
+        if (p.get("bootstrap") or {}).get("past_range") == "upper":
+            L += ["", f"The interval of {k} reaches past the last design level ({p['bounds'][1]:.4g} "
+                  f"{p['unit']}): no simulation bounds it there, so its upper end is open; add a design "
+                  f"level beyond it (--levels {k}=...) to close it."]
     for k, p in rep["parameters"].items():
         wide = (p.get("bootstrap") or {}).get("widened_to")
         if wide:

@@ -13,7 +13,10 @@ surrogate is a *main-effects response surface*:
   difference from the same seed's centre curve (common random numbers: the
   same packing, so a difference is the parameter's and not the packing's),
   interpolated piecewise-linearly between levels and zero at the reference
-  value. No extrapolation: fits stay within the design range.
+  value. No extrapolation in a fit: fits stay within the design range. Only
+  the parameters' bootstrap extends a response past its last level
+  (:meth:`ParamResponse.extended`), so that replicates of a fit near the end
+  of the range are not stopped there.
 
 Why more than one seed for the levels: a packing's breakage is erratic
 (where the first bonds fail, whether the force recovers), so near and
@@ -53,6 +56,12 @@ class ParamResponse:
     # (n_values, level_seeds, n_grid): each level seed's paired difference minus their mean
     # (zero at the reference, None with one level seed): what the mean's own error is drawn from
     deviations: Optional[np.ndarray] = None
+    # past the last level, the last segment's slope continues up to here (None: held flat)
+    extrapolate_to: Optional[float] = None
+
+    def extended(self, upper: float) -> "ParamResponse":
+        """This response continued linearly past its last level up to ``upper``."""
+        return replace(self, extrapolate_to=float(upper))
 
     def perturbed(self, rng: np.random.Generator) -> "ParamResponse":
         """A draw of this response within its own error: each level's mean difference plus a
@@ -67,7 +76,8 @@ class ParamResponse:
 
     def delta(self, x: float) -> np.ndarray:
         v = self.values
-        x = float(np.clip(x, v[0], v[-1]))
+        top = v[-1] if self.extrapolate_to is None else max(v[-1], self.extrapolate_to)
+        x = float(np.clip(x, v[0], top))
         i = int(np.clip(np.searchsorted(v, x) - 1, 0, v.size - 2))
         w = (x - v[i]) / (v[i + 1] - v[i])
         return (1.0 - w) * self.deltas[i] + w * self.deltas[i + 1]
@@ -111,6 +121,12 @@ class CurveSurrogate:
         (:meth:`ParamResponse.perturbed`); the centre runs are the same."""
         return CurveSurrogate(self.grid_mm, self.centre_runs,
                               {k: r.perturbed(rng) for k, r in self.responses.items()})
+
+    def extended(self, uppers: Mapping[str, float]) -> "CurveSurrogate":
+        """The surrogate with the named responses continued past their last level
+        (:meth:`ParamResponse.extended`)."""
+        return CurveSurrogate(self.grid_mm, self.centre_runs,
+                              {k: r.extended(uppers[k]) if k in uppers else r for k, r in self.responses.items()})
 
     def predict_runs(self, values: Mapping[str, float]) -> np.ndarray:
         """One curve per packing seed at ``values`` (n_seeds, n_grid): each seed's centre run
