@@ -52,7 +52,8 @@ def dataset(k, kw):
     return t.specimens(seeds=seeds, rng_seed=100 + k, **kw)
 
 
-OPTIONS = {"levels": {}, "seeds": (1, 2, 3, 4, 5, 6), "vary_model_seeds": False, "alpha": 0.05, "level_seeds": 2}
+OPTIONS = {"levels": {}, "seeds": (1, 2, 3, 4, 5, 6), "vary_model_seeds": False, "alpha": 0.05, "level_seeds": 2,
+           "n_bins": None}
 
 
 def run(specs, B, k=0):
@@ -63,8 +64,9 @@ def run(specs, B, k=0):
     seeds = OPTIONS["seeds"]
     if OPTIONS["vary_model_seeds"]:
         seeds = tuple(s + 1000 + 20 * k for s in seeds)
+    more = {"n_bins": OPTIONS["n_bins"]} if OPTIONS["n_bins"] else {}
     cfg = t.config(null_replicates=B, levels=OPTIONS["levels"], seeds=seeds, alpha=OPTIONS["alpha"],
-                   level_seeds=OPTIONS["level_seeds"])
+                   level_seeds=OPTIONS["level_seeds"], **more)
     return lp.run_loop(cfg, specs, log=lambda *a: None).report
 
 
@@ -83,6 +85,8 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--null", type=int, default=20)
     ap.add_argument("--coverage", type=int, default=10)
+    ap.add_argument("--first-dataset", type=int, default=0,
+                    help="number of the first dataset (datasets k, k+1, ...: new packings and draws)")
     ap.add_argument("--replicates", type=int, default=100)
     ap.add_argument("--only", help="run only the case whose label starts with this (e.g. nothing)")
     ap.add_argument("--model-seeds", type=int, default=6, help="centre packing seeds of the model (default 6)")
@@ -92,9 +96,11 @@ def main():
                     help="the tests' fewer design levels instead of the catalogue's")
     ap.add_argument("--alpha", type=float, default=0.05, help="significance level of the null gate")
     ap.add_argument("--level-seeds", type=int, default=2, help="seeds run at each design level (default 2)")
+    ap.add_argument("--bins", type=int, default=None, help="displacement bins compared (default: the loop's)")
     a = ap.parse_args()
     OPTIONS.update(levels=t.LEVELS if a.test_levels else {}, seeds=tuple(range(1, a.model_seeds + 1)),
-                   vary_model_seeds=a.vary_model_seeds, alpha=a.alpha, level_seeds=a.level_seeds)
+                   vary_model_seeds=a.vary_model_seeds, alpha=a.alpha, level_seeds=a.level_seeds,
+                   n_bins=a.bins)
     t0 = time.perf_counter()
     print("| planted | named (dataset 0) | size, 95 % interval (dataset 0) | named right / covered over datasets |")
     print("| --- | --- | --- | --- |")
@@ -103,7 +109,7 @@ def main():
             continue
         n = a.null if truth_name is None and label == "nothing" else (a.coverage if truth else 1)
         named, covered, first, false, best_p = 0, 0, None, [], []
-        for k in range(n):
+        for k in range(a.first_dataset, a.first_dataset + n):
             rep = run(dataset(k, kw), a.replicates, k)
             top = max(rep["candidates"], key=lambda c: c["delta_chi2"])
             size = ""

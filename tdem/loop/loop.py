@@ -18,21 +18,21 @@ Statistics. The curve is compared on ``n_bins`` displacement bins (bin means
 of force). For bin b the residual of the fitting set's mean curve is
 standardised by sigma_b^2 = s_b^2 (1 / n_fit + 1 / n_seeds), where s_b^2 is
 the pooled variance of the specimens about their mean and of the model's
-packing seeds about theirs (the scatter between nominally equal specimens,
-which both measure), smoothed over neighbouring bins and floored at 2 % of
-the largest mean force. chi^2 = sum of squared standardised residuals. A
-candidate with k extra parameters is scored by AIC = chi^2 + 2 (k_base + k).
-Its improvement is significant when the likelihood-ratio p-value
-P(chi^2_k > chi^2_base - chi^2_cand) is below alpha / (number of candidates)
-(Bonferroni), its AIC is lower than the base model's, and its
-leave-one-out cross-validated chi^2 (every specimen, held-out ones included,
-left out of the fit once and scored; needs three specimens) is lower than
-the base model's; with cross-validation off, the held-out specimens' chi^2
-must drop instead. Among significant candidates the lowest AIC wins;
+packing seeds about theirs, smoothed over neighbouring bins and floored at
+2 % of the largest mean force; chi^2 is the sum of squared standardised
+residuals. A candidate is significant when its chi^2 gain over the base fit
+has a p-value of at most alpha against the best gain any candidate finds on
+bootstrap replicates of the fitted base model (the null gate,
+:mod:`tdem.loop.gate`: the replicates carry the model mean's own error, which
+every leave-one-out fold shares), its AIC = chi^2 + 2 (k_base + k) is lower
+than the base model's, and its leave-one-out cross-validated chi^2 is lower
+than the base model's (with cross-validation off, the held-out specimens'
+chi^2 must drop instead). Among significant candidates the lowest AIC wins;
 candidates within 2 AIC units of it count as equally supported and the
-cross-validated (or held-out) chi^2 decides between them. The final fits
-use the fitting specimens only, so the held-out errors are out of sample
-for the parameters (not for the choice of effect).
+cross-validated (or held-out) chi^2 decides between them. The winner is then
+simulated (``--verify-runs``) and withdrawn if the simulation disagrees with
+the surrogate. The final fits use the fitting specimens only, so the held-out
+errors are out of sample for the parameters (not for the choice of effect).
 
 Modules, by stage: base parameters :mod:`tdem.loop.free`; curves, first
 contact and scalars :mod:`tdem.loop.curves`; the model and its fits
