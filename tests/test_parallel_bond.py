@@ -339,7 +339,7 @@ def test_trig_free_spin_matches_cos_sin(taichi_cpu):
     """The Cayley form that Vulkan f64 uses (no f64 sin/cos in SPIR-V) against cos/sin, in f64."""
     import taichi as ti
 
-    from tdem.engine.bond import spin_trig_free
+    from tdem.engine.bond import cayley_cos_sin
 
     angles = np.concatenate([[0.0], np.geomspace(1e-12, 2e-2, 60)])
     angles = np.concatenate([angles, -angles[1:]])
@@ -354,7 +354,8 @@ def test_trig_free_spin_matches_cos_sin(taichi_cpu):
         for k in range(ang.shape[0]):
             axis = ti.Vector([nx, ny, nz])
             v = ti.Vector([vx, vy, vz])
-            out[k, 0] = spin_trig_free(v, axis, ang[k])
+            c, s = cayley_cos_sin(ang[k])
+            out[k, 0] = v * c + axis.cross(v) * s
             out[k, 1] = v * ti.cos(ang[k]) + axis.cross(v) * ti.sin(ang[k])
 
     spin(*n, *vec)

@@ -32,13 +32,6 @@ def cayley_cos_sin(angle: float):
 
 
 @ti.func
-def spin_trig_free(vec, n, angle: float):
-    """Rotate a vector lying in the plane normal to n by angle about n, without trigonometry."""
-    c, s = cayley_cos_sin(angle)
-    return vec * c + n.cross(vec) * s
-
-
-@ti.func
 def spin_cos_sin(angle: float):
     """(cos, sin) of the spin angle: trigonometry wherever the backend has it in the working
     precision, so CPU and CUDA keep the original form; the Cayley form only on Vulkan in f64

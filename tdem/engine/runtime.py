@@ -20,7 +20,7 @@ _current: tuple | None = None
 _device: str | None = None
 _trig_free = False
 
-# set to 1 to take the trig-free bond spin (tdem.engine.bond.spin_trig_free) on every backend;
+# set to 1 to take the trig-free bond spin (tdem.engine.bond.cayley_cos_sin) on every backend;
 # for comparing it with cos/sin on the CPU
 TRIG_FREE_ENV = "TDEM_TRIG_FREE_SPIN"
 
