@@ -442,6 +442,22 @@ def test_a_fit_near_the_end_of_its_design_range_has_replicates_that_go_past_it(t
     assert "reaches past the last design level" in (tmp_path / "report.md").read_text()
 
 
+def test_a_named_effect_says_what_else_leaves_its_signature(tmp_path):
+    # The uncatalogued load-cell gain F (1 + 0.15 F / 1 N) on the stand-in, dataset 0 of
+    # docs/loop_cases/analytic_cases.py with its own model seeds: cortex_stiffness passes every
+    # test (the stand-in's cortex term adds force growing as the square of the displacement, as
+    # the gain does), the simulated check with two seeds agrees. The loop cannot tell them
+    # apart, so the report names the look-alike beside the effect.
+    specs = specimens(gain=0.15, seeds=range(11, 17), rng_seed=100)
+    cfg = config(null_replicates=60, levels={}, seeds=tuple(range(1001, 1011)), verify_runs=2)
+    res = lp.run_loop(cfg, specs, log=lambda *a: None)
+    rep = rp.write_outputs(res, cfg, tmp_path)
+    assert rep["effect"] == "cortex_stiffness"
+    assert "load cell whose gain grows with force" in rep["effect_look_alikes"]
+    md = (tmp_path / "report.md").read_text()
+    assert "**The same signature can come from** a load cell whose gain grows with force" in md
+
+
 # --------------------------------------------------------------------------- the simulated check
 
 def test_effect_is_withdrawn_when_the_simulated_check_disagrees(monkeypatch, tmp_path):

@@ -53,7 +53,7 @@ def dataset(k, kw):
 
 
 OPTIONS = {"levels": {}, "seeds": (1, 2, 3, 4, 5, 6), "vary_model_seeds": False, "alpha": 0.05, "level_seeds": 2,
-           "n_bins": None}
+           "n_bins": None, "verify_runs": 1}
 
 
 def run(specs, B, k=0):
@@ -65,6 +65,7 @@ def run(specs, B, k=0):
     if OPTIONS["vary_model_seeds"]:
         seeds = tuple(s + 1000 + 20 * k for s in seeds)
     more = {"n_bins": OPTIONS["n_bins"]} if OPTIONS["n_bins"] else {}
+    more["verify_runs"] = OPTIONS["verify_runs"]
     cfg = t.config(null_replicates=B, levels=OPTIONS["levels"], seeds=seeds, alpha=OPTIONS["alpha"],
                    level_seeds=OPTIONS["level_seeds"], **more)
     return lp.run_loop(cfg, specs, log=lambda *a: None).report
@@ -97,18 +98,22 @@ def main():
     ap.add_argument("--alpha", type=float, default=0.05, help="significance level of the null gate")
     ap.add_argument("--level-seeds", type=int, default=2, help="seeds run at each design level (default 2)")
     ap.add_argument("--bins", type=int, default=None, help="displacement bins compared (default: the loop's)")
+    ap.add_argument("--repeat-all", action="store_true",
+                    help="run the cases without a single true size (two effects, the gain) over --coverage datasets too")
+    ap.add_argument("--verify-runs", type=int, default=1,
+                    help="seeds of the simulated check (default 1, the tests' config; tdem loop's default is 2)")
     a = ap.parse_args()
     OPTIONS.update(levels=t.LEVELS if a.test_levels else {}, seeds=tuple(range(1, a.model_seeds + 1)),
                    vary_model_seeds=a.vary_model_seeds, alpha=a.alpha, level_seeds=a.level_seeds,
-                   n_bins=a.bins)
+                   n_bins=a.bins, verify_runs=a.verify_runs)
     t0 = time.perf_counter()
     print("| planted | named (dataset 0) | size, 95 % interval (dataset 0) | named right / covered over datasets |")
     print("| --- | --- | --- | --- |")
     for label, kw, truth_name, truth in CASES:
         if a.only and not label.startswith(a.only):
             continue
-        n = a.null if truth_name is None and label == "nothing" else (a.coverage if truth else 1)
-        named, covered, first, false, best_p = 0, 0, None, [], []
+        n = a.null if truth_name is None and label == "nothing" else (a.coverage if truth or a.repeat_all else 1)
+        named, covered, first, false, best_p, verdicts = 0, 0, None, [], [], {}
         for k in range(a.first_dataset, a.first_dataset + n):
             rep = run(dataset(k, kw), a.replicates, k)
             top = max(rep["candidates"], key=lambda c: c["delta_chi2"])
@@ -123,6 +128,8 @@ def main():
                 named += rep["effect"] is None
                 if rep["effect"] is not None:
                     false.append(f"{rep['effect']} (dataset {k})")
+            elif not truth:
+                verdicts[rep["effect"] or "nothing"] = verdicts.get(rep["effect"] or "nothing", 0) + 1
             elif truth:
                 if rep["effect"] == truth_name:
                     named += 1
@@ -131,6 +138,8 @@ def main():
             tally = f"nothing added in {named} of {n}" + (f"; added: {', '.join(false)}" if false else "")
         elif truth:
             tally = f"{named} of {n} named, {covered} of {named} intervals cover {truth[1]:g}"
+        elif n > 1:
+            tally = "; ".join(f"{v} of {n}: {k}" for k, v in sorted(verdicts.items(), key=lambda kv: -kv[1]))
         else:
             tally = "-"
         if first is None:

@@ -84,6 +84,9 @@ class Candidate:
     chain: Optional[Callable[[Mapping[str, float]], list]] = None
     # specimen: parameter values -> extra --set overrides (beyond "name=value")
     overrides: Optional[Callable[[Mapping[str, float]], List[str]]] = None
+    # what else leaves this signature (outside the catalogue, or not told apart from it on
+    # the cases measured): the report names them beside the effect, so that it is checked
+    look_alikes: str = ""
 
     def scene_overrides(self, values: Mapping[str, float]) -> List[str]:
         if self.kind != KIND_SPECIMEN:
@@ -178,7 +181,10 @@ def _chain_candidates(geo: SceneGeometry, d_ref: float, f_ref: float) -> List[Ca
             # limit: the frame would take the whole measured rupture displacement
             (FreeParam("compliance_mm_per_N", "mm/N", 0.0, c_max, 0.0, (),
                        "1 / k_frame", upper_limit=2 * c_max),),
-            chain=frame_chain),
+            chain=frame_chain,
+            look_alikes="this compliance with a small seating toe beside it (mini scene, frame 0.3 mm/N "
+                        "+ toe 0.3 mm: the frame is named, the toe's share in its size); measure the frame "
+                        "alone (--frame) to separate them"),
         Candidate(
             "seating_toe", KIND_CHAIN,
             "soft seating zone at first contact (roughness, out-of-round section)",
@@ -187,7 +193,10 @@ def _chain_candidates(geo: SceneGeometry, d_ref: float, f_ref: float) -> List[Ca
             # limit: a toe as long as the measured rupture displacement (it then shifts it by half)
             (FreeParam("d_toe_mm", "mm", 0.0, 0.5 * d_ref, 0.0, (), "length of the soft zone",
                        upper_limit=d_ref),),
-            chain=toe_chain),
+            chain=toe_chain,
+            look_alikes="this toe with a frame compliance beside it (mini scene, frame 0.3 mm/N + toe "
+                        "1.2 mm: the toe is named 1.6 mm, the frame's share in its size); measure the "
+                        "frame alone (--frame) to separate them"),
         Candidate(
             "diameter_scaling", KIND_CHAIN,
             "specimen diameter differing from the model's (geometric similarity, equal length)",
@@ -217,7 +226,10 @@ def _specimen_candidates(geo: SceneGeometry) -> List[Candidate]:
             "steeper loading branch once the cortex ring bends (above ~0.5 mm), earlier rupture "
             "at a slightly higher force; the first contact stage unchanged",
             (FreeParam("bond.cortex_stiffness_factor", "-", 1.0, 4.0, 1.0, (2.0, 4.0),
-                       "cortex-cortex bond stiffness / pith bond stiffness"),)),
+                       "cortex-cortex bond stiffness / pith bond stiffness"),),
+            look_alikes="a load cell whose gain grows with force (not in the catalogue; on the analytic "
+                        "stand-in F (1 + 0.15 F / 1 N) was named cortex_stiffness in 6 of 10 datasets); "
+                        "check the load cell's calibration at several loads before taking the factor"),
         Candidate(
             "cortex_strength", KIND_SPECIMEN,
             "cortex bonds stronger than pith bonds (bond.cortex_strength_factor)",
@@ -256,6 +268,8 @@ def describe(catalogue: Mapping[str, Candidate]) -> str:
         lines.append(f"{c.name}  [{c.kind}]")
         lines.append(f"    {c.summary}")
         lines.append(f"    residual signature: {c.signature}")
+        if c.look_alikes:
+            lines.append(f"    also leaves it: {c.look_alikes}")
         for p in c.params:
             lv = f"; design levels {', '.join(f'{x:g}' for x in p.levels)}" if p.levels else ""
             up = "data" if not math.isfinite(p.upper) else f"{p.upper:.4g}"

@@ -326,6 +326,8 @@ def _run_curve_loop(args, conf: dict, cfg: LoopConfig, out: Path) -> int:
               + (f", 95 % interval {rp.interval_text(iv)} {p['unit']}" if iv else "")
               + (f" (at the {p['at_bound']} bound of its range)" if p.get("at_bound")
                  and iv and None in iv else ""))
+    if rep.get("effect_look_alikes"):
+        print(f"  the same signature can come from {rep['effect_look_alikes']}")
     if rep.get("leftover"):
         print(f"residual: {rep['leftover']['verdict']} (p = {rep['leftover']['null_p_value']:.3g})")
     print(f"wrote {', '.join(str(out / f) for f in rep['files'])}")

@@ -135,8 +135,7 @@ def select_candidates(cfg: LoopConfig, geo, rupture_displacement_mm: float,
             continue
         if cand.kind == cat.KIND_SPECIMEN:
             ps = tuple(p.with_levels(cfg.levels[p.name]) if p.name in cfg.levels else p for p in cand.params)
-            cand = cat.Candidate(cand.name, cand.kind, cand.summary, cand.signature, ps,
-                                 cand.chain, cand.overrides)
+            cand = dataclasses.replace(cand, params=ps)
         cands.append(cand)
     return cands
 
@@ -570,6 +569,7 @@ def _curve_report(cfg: LoopConfig, meas: MeasuredSet, des: Design, bs: BaseStage
         "force_noise_sd_N": {names[i]: noise[i] for i in range(n)},
         "effect": winner.name if winner else None,
         "effect_signature": winner.signature if winner else None,
+        "effect_look_alikes": (winner.look_alikes or None) if winner else None,
         "comparable_candidates": choice.tied,
         "parameters": ({k: {**v, "bootstrap": left.intervals.get(k)} for k, v in
                         next(r for r in results if r["name"] == winner.name)["parameters"].items()}

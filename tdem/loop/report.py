@@ -213,6 +213,8 @@ def _md_result(rep: dict) -> List[str]:
                 "lower AIC and lower cross-validated (or held-out) chi2), so the model stays as fitted.", ""]
     L = [f"## Result: add **{rep['effect']}**", "",
          f"Residual signature it explains: {rep['effect_signature']}.", "",
+         *([f"**The same signature can come from** {rep['effect_look_alikes']}.", ""]
+           if rep.get("effect_look_alikes") else []),
          "| parameter | value | sd (curvature) | sd (bootstrap) | 95 % interval | unit |",
          "| --- | --- | --- | --- | --- | --- |"]
     for k, p in rep["parameters"].items():

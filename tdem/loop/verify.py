@@ -117,6 +117,7 @@ def _withdraw(res: "LoopResult", why: str, alpha: float) -> None:
     rep["withheld_effect"] = rep["effect"]
     rep["effect"] = None
     rep["effect_signature"] = None
+    rep["effect_look_alikes"] = None
     rep["parameters"] = {}
     rep["refit_base_parameters"] = None
     rep["error_after"] = None
