@@ -51,6 +51,10 @@ class FreeParam:
             return "upper"
         return None
 
+    def is_absent_at(self, value: float) -> bool:
+        """Whether ``value`` is the reference, where a candidate's effect is absent."""
+        return math.isclose(value, self.reference, rel_tol=1e-9, abs_tol=1e-12)
+
     def can_widen(self) -> bool:
         return math.isfinite(self.upper_limit) and self.upper < self.upper_limit * (1 - 1e-9)
 

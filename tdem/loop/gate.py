@@ -165,8 +165,7 @@ def bootstrap_parameters(obj: Objective, model: Model, fit: Fit, n_rep: int, rng
             interval = [float(max(p.lower, 2 * est - hi)), None if past else float(min(p.upper, top))]
         else:
             at = p.upper if side == "upper" else p.lower
-            closed = math.isclose(at, p.reference, rel_tol=1e-9, abs_tol=1e-12)
-            edge = float(at) if closed else None
+            edge = float(at) if p.is_absent_at(at) else None
             interval = [float(lo), edge] if side == "upper" else [edge, float(hi)]
         out[p.name] = {"sd": float(v.std(ddof=1)), "bias": float(v.mean() - est),
                        "interval": interval, "at_bound": side, "past_range": past,
@@ -189,7 +188,7 @@ def _past_design_range(model: Model, fraction: float) -> Tuple[Model, Dict[str, 
             ps = []
             for p in c.params:
                 r = model.surrogate.responses.get(p.name)
-                if (r is not None and not math.isclose(p.upper, p.reference, rel_tol=1e-9, abs_tol=1e-12)
+                if (r is not None and not p.is_absent_at(p.upper)
                         and math.isclose(p.upper, float(r.values[-1]), rel_tol=1e-9)):
                     uppers[p.name] = p.upper + fraction * (p.upper - p.lower)
                     p = replace(p, upper=uppers[p.name])
