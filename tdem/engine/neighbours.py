@@ -5,7 +5,8 @@ a bucket, so every candidate is checked against its own cell coordinates.
 Cells are sized for the bulk of the spheres; a larger sphere searches more
 cells around itself (``reach``). A pair is found once, by its owner (the
 larger sphere, ties to the lower index), whose search radius 2 r + skin
-covers every smaller partner.
+covers every smaller partner. Each particle searches once: the count keeps
+its first partners, which the fill copies into the table.
 
 All orders are fixed (buckets and reverse tables are sorted), so a rebuild
 gives the same tables whatever the thread count.
@@ -19,8 +20,8 @@ rebuilds only when one of its own particles asks, exactly as it would alone.
 """
 import taichi as ti
 
-from tdem.engine.scope import (bucket_span, clear_gate, particle_span, rebuild_gate, replica_span, slot_span,
-                               sync_if)
+from tdem.engine.scope import (CANDIDATE_WIDTH, bucket_span, clear_gate, particle_span, rebuild_gate, replica_span,
+                               slot_span, sync_if)
 
 
 @ti.func
@@ -40,11 +41,6 @@ def sort_segment(arr: ti.template(), a: ti.i32, b: ti.i32):
             arr[m + 1] = arr[m]
             m -= 1
         arr[m + 1] = key
-
-
-@ti.func
-def owns(s: ti.template(), i: ti.i32, j: ti.i32) -> ti.i32:
-    return (s.r[i] > s.r[j]) or (s.r[i] == s.r[j] and i < j)
 
 
 @ti.func
@@ -123,7 +119,28 @@ def save_old_pairs(s: ti.template(), r0: ti.i32, mode: ti.template()):
 
 
 @ti.func
+def found_in_cell(s: ti.template(), i: ti.i32, j: ti.i32, c, x_i, r_i: float, cut_base: float) -> ti.i32:
+    """1 when j is in cell c (not only in its bucket), i (at x_i, radius r_i) owns the pair and
+    they are within r_i + r_j + skin (cut_base = r_i + skin), else 0.
+
+    Every test is evaluated and combined as integers, with no branch: about a third of the
+    spheres a search looks at pass the cell and owner tests, at random, so a branch per
+    test was mispredicted often enough to take most of a rebuild's time (1.7x on the
+    paper stalk's search, docs/benchmarks.md).
+    """
+    cj = s.cell_of[j]
+    rj = s.r[j]
+    cut = cut_base + rj
+    d2 = (s.x[j] - x_i).norm_sqr()
+    same_cell = ti.cast(cj[0] == c[0], ti.i32) & ti.cast(cj[1] == c[1], ti.i32) & ti.cast(cj[2] == c[2], ti.i32)
+    owned = ti.cast(r_i > rj, ti.i32) | (ti.cast(r_i == rj, ti.i32) & ti.cast(i < j, ti.i32))
+    return same_cell & owned & ti.cast(d2 < cut * cut, ti.i32)
+
+
+@ti.func
 def count_pairs(s: ti.template(), r0: ti.i32, mode: ti.template()):
+    """Search each particle's cells once: its pair count, and its first CANDIDATE_WIDTH partners
+    kept in found_j in search order, so that fill_pairs copies them instead of searching again."""
     gate = rebuild_gate(s, r0, mode)
     p_lo, p_hi = particle_span(s, r0, mode)
     rep_lo, rep_hi = replica_span(s, r0, mode)
@@ -132,6 +149,9 @@ def count_pairs(s: ti.template(), r0: ti.i32, mode: ti.template()):
         if s.flag_rebuild[r] == 1:
             ci = s.cell_of[i]
             nc = s.reach[i]
+            x_i = s.x[i]
+            r_i = s.r[i]
+            cut_base = r_i + s.skin[r]
             cnt = 0
             for dx in range(-nc, nc + 1):
                 for dy in range(-nc, nc + 1):
@@ -140,10 +160,11 @@ def count_pairs(s: ti.template(), r0: ti.i32, mode: ti.template()):
                         h = bucket(s, r, c)
                         for q in range(s.cell_start[h], s.cell_start[h + 1]):
                             j = s.cell_items[q]
-                            if j != i and all(s.cell_of[j] == c) and owns(s, i, j):
-                                cut = s.r[i] + s.r[j] + s.skin[r]
-                                if (s.x[j] - s.x[i]).norm_sqr() < cut * cut:
-                                    cnt += 1
+                            # a branch on the combined test is well predicted (few are found)
+                            if found_in_cell(s, i, j, c, x_i, r_i, cut_base) == 1:
+                                if cnt < CANDIDATE_WIDTH:
+                                    s.found_j[i, cnt] = j
+                                cnt += 1
             s.own_cnt[i] = cnt
     sync_if(s, mode, gate)
     # offsets inside each replica's segment, which starts at q_lo: serial per replica
@@ -164,33 +185,46 @@ def count_pairs(s: ti.template(), r0: ti.i32, mode: ti.template()):
 
 @ti.func
 def fill_pairs(s: ti.template(), r0: ti.i32, mode: ti.template()):
+    """Each particle's pairs in its slots of the table, in search order, with their history.
+
+    A particle with more than CANDIDATE_WIDTH pairs (a few large spheres) searches again.
+    """
     # an overflowing replica has cleared its flag in count_pairs: its tables are not filled
     gate = rebuild_gate(s, r0, mode)
     p_lo, p_hi = particle_span(s, r0, mode)
     for i in range(p_lo, p_lo + (p_hi - p_lo) * gate):
         r = s.rep[i]
         if s.flag_rebuild[r] == 1:
-            ci = s.cell_of[i]
-            nc = s.reach[i]
-            k = s.own_off[i]
-            for dx in range(-nc, nc + 1):
-                for dy in range(-nc, nc + 1):
-                    for dz in range(-nc, nc + 1):
-                        c = ci + ti.Vector([dx, dy, dz])
-                        h = bucket(s, r, c)
-                        for q in range(s.cell_start[h], s.cell_start[h + 1]):
-                            j = s.cell_items[q]
-                            if j != i and all(s.cell_of[j] == c) and owns(s, i, j):
-                                cut = s.r[i] + s.r[j] + s.skin[r]
-                                if (s.x[j] - s.x[i]).norm_sqr() < cut * cut:
+            k0 = s.own_off[i]
+            cnt = s.own_cnt[i]
+            if cnt <= CANDIDATE_WIDTH:
+                for q in range(cnt):
+                    s.pair_j[k0 + q] = s.found_j[i, q]
+            else:
+                ci = s.cell_of[i]
+                nc = s.reach[i]
+                x_i = s.x[i]
+                r_i = s.r[i]
+                cut_base = r_i + s.skin[r]
+                k = k0
+                for dx in range(-nc, nc + 1):
+                    for dy in range(-nc, nc + 1):
+                        for dz in range(-nc, nc + 1):
+                            c = ci + ti.Vector([dx, dy, dz])
+                            h = bucket(s, r, c)
+                            for q in range(s.cell_start[h], s.cell_start[h + 1]):
+                                j = s.cell_items[q]
+                                if found_in_cell(s, i, j, c, x_i, r_i, cut_base) == 1:
                                     s.pair_j[k] = j
-                                    # carry the tangential history of a pair that persists
-                                    hist = ti.Vector([0.0, 0.0, 0.0])
-                                    for m in range(s.old_off[i], s.old_off[i] + s.old_cnt[i]):
-                                        if s.old_j[m] == j:
-                                            hist = s.old_hist[m]
-                                    s.hist[k] = hist
                                     k += 1
+            for k in range(k0, k0 + cnt):
+                # carry the tangential history of a pair that persists
+                j = s.pair_j[k]
+                hist = ti.Vector([0.0, 0.0, 0.0])
+                for m in range(s.old_off[i], s.old_off[i] + s.old_cnt[i]):
+                    if s.old_j[m] == j:
+                        hist = s.old_hist[m]
+                s.hist[k] = hist
     sync_if(s, mode, gate)
     fill_reverse(s, r0, mode)
 
