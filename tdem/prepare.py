@@ -20,6 +20,8 @@ import numpy as np
 
 from tdem.engine import bond_law, timestep
 from tdem.engine.model import Model, Walls
+from tdem.engine.skin import cell_size_m as skin_cell_size_m
+from tdem.engine.skin import reach_of
 from tdem.errors import SceneError
 from tdem.regions import REGION_PITH
 from tdem.scene.schema import Scene
@@ -79,8 +81,8 @@ def prepare(scene: Scene, assembly) -> Model:
         settle_local_damping=cfg.settle_local_damping, backend=cfg.backend, precision=cfg.precision,
         threads=cfg.threads, serial_below_particles=cfg.serial_below_particles, cpu_workers=cfg.cpu_workers,
         max_neighbours=cfg.max_neighbours,
-        skin_m=skin, cell_size_m=cell, origin_m=a.position.min(axis=0) - 2 * cell,
-        reach=np.maximum(1, np.ceil((2 * r + skin) / cell)).astype(np.int32),
+        skin_m=skin, adaptive_skin=cfg.adaptive_skin, cell_size_m=cell, origin_m=a.position.min(axis=0) - 2 * cell,
+        reach=reach_of(r, skin, cell),
         pair_capacity=max(16, cfg.max_neighbours * n), hash_size=next_pow2(2 * n))
 
 
@@ -90,8 +92,8 @@ def skin_m(scene: Scene, radius_m: np.ndarray) -> float:
 
 
 def cell_size_m(scene: Scene, radius_m: np.ndarray) -> float:
-    """Hash cells fit the bulk of the spheres (the 95th percentile), a larger one searches further."""
-    return 2.0 * float(np.quantile(radius_m, 0.95)) + skin_m(scene, radius_m)
+    """Hash cells for the scene's skin (tdem.engine.skin.cell_size_m)."""
+    return skin_cell_size_m(radius_m, skin_m(scene, radius_m))
 
 
 def bond_law_of(scene: Scene):

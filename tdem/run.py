@@ -406,6 +406,9 @@ class Recorder:
             "wall_time_s": wall_time_s,
             "particle_steps_per_s": sim.n_particles * sim.steps / max(wall_time_s, 1e-12),
             "neighbour_rebuilds": sim.n_rebuilds,
+            "neighbour_skin_m": sim.model.skin_m,
+            # simulation.adaptive_skin widens it while rebuilds come every few steps (engine/skin.py)
+            "largest_neighbour_skin_m": sim.engine.largest_skin_m(sim.replica),
             # the run ended stop_after_rupture past the rupture peak, before its stop_displacement
             "stopped_after_rupture": self.stopped_after_rupture,
         }

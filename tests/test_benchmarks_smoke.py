@@ -74,3 +74,15 @@ def test_batch_benchmark_matches_separate_runs(tmp_path):
     assert len(report["batched_particle_steps_per_s"]) == len(report["separate_particle_steps_per_s"]) == 3
     assert min(report["batched_particle_steps_per_s"] + report["separate_particle_steps_per_s"]) > 0
     assert report["batched_kernel"] in ("per_replica", "serial", "parallel")
+
+
+def test_whole_run_against_the_same_tree_gives_the_same_curve(tmp_path):
+    out = tmp_path / "whole.json"
+    _run([str(REPO / "benchmarks" / "whole_run.py"), "--other", str(REPO), "--scene",
+          str(REPO / "scenes" / "orss_mini.toml"), "--pairs", "1", "--set", 'walls.1.stop_displacement="0.3 mm"',
+          "--out", str(out)], tmp_path, timeout=300)
+    report = json.loads(out.read_text())
+    (pair,) = report["pairs"]
+    assert pair["same_curve"]
+    assert pair["this"]["steps"] == pair["other"]["steps"] > 0
+    assert pair["this"]["neighbour_rebuilds"] == pair["other"]["neighbour_rebuilds"]

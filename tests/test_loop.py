@@ -32,11 +32,13 @@ from tdem.loop.surrogate import build_surrogate
 
 SCENE = "tests/data/loop_mini.toml"   # the earlier mini specimen: see its header
 # Long enough that every measured rupture and its 15 % fall, shifted by a planted chain effect,
-# lie inside the compared window (0.84 x 6.5 = 5.46 mm): the loop refuses a shorter one. With
+# lie inside the compared window (0.84 x 7 = 5.88 mm): the loop refuses a shorter one. With
 # 6 mm (5.04 mm) the window held them by 0.1-0.2 mm, and any change of the engine's last bits
 # moved some packings' falls out of it (the premultiplied bond kernel: a planted toe's rupture
-# at 4.71 mm falling at 5.12 mm, a stiff cortex's at 4.55 mm falling at 5.14 mm).
-STOP = "walls.1.stop_displacement=6.5 mm"
+# at 4.71 mm falling at 5.12 mm, a stiff cortex's at 4.55 mm falling at 5.14 mm); with 6.5 mm
+# (5.46 mm), the partner-ordered pair tables (2026-12-22): a stiff cortex's rupture at 3.29 mm
+# falling slowly, by 15 % only at 5.5 mm.
+STOP = "walls.1.stop_displacement=7 mm"
 # six packings: five fit, one held out. Packing scatter is large (deformation at rupture sd
 # ~0.5 mm between seeds), so four specimens cannot separate softening effects reliably.
 MEASURED_SEEDS = (11, 12, 13, 14, 15, 16)
@@ -361,18 +363,40 @@ def test_planted_cortex_stiffness_with_measured_diameters(sims):
     # Cortex bonds 3x stiffer, every specimen's diameter given (as a --geometry file gives it):
     # diameter_scaling is not a candidate (the issue: D = 16.43 mm was added where the stalks
     # measured 14.9-15.35 mm). Without the effect the base stiffness goes to the upper bound of
-    # 4.0e7-5.2e7 N/m^3 and is flagged; cortex_stiffness passes the gate and brings it inside
-    # (5.1e7), so it is added. (Its size is not right, next test; the residual after it is near
-    # its null's edge, p 0.02-0.07 on the two draws of docs/loop.md, so no verdict is asked here.)
+    # 4.0e7-5.2e7 N/m^3 and is flagged. cortex_stiffness passes the gate; whether it is added
+    # depends on where the joint fit puts the base: inside (5.1e7 with the engine before
+    # 2026-12-22), or still at the bound (5.2e7 with the partner-ordered tables and the 7 mm
+    # stroke), and then the effect is withheld and the report asks for a wider range, which is
+    # the rule (issue 15, item 5). Either way no other effect is named (next test: why it is
+    # not named with the range widened).
     rep = _loop(sims, _specimens(sims, planted="cortex_stiffness", give_diameter=True)).report
     assert rep["measured_diameters_mm"] is not None
     assert "diameter_scaling" not in {c["name"] for c in rep["candidates"]}
     assert rep["at_bound"] == ["bond.normal_stiffness_per_area"]
-    assert rep["effect"] == "cortex_stiffness" and rep["at_bound_with_effect"] == []
-    _assert_error_cut(rep)
+    passed = [c["name"] for c in rep["candidates"] if c["verdict"] == "significant" and c["adequate"]]
+    assert passed == ["cortex_stiffness"]
+    if rep["effect"] is None:
+        assert rep["withheld"].startswith("cortex_stiffness passes the gate, but with it base parameter(s) "
+                                          "bond.normal_stiffness_per_area still sit at a bound")
+        assert "widen --free" in rep["withheld"]
+    else:
+        assert rep["effect"] == "cortex_stiffness" and rep["at_bound_with_effect"] == []
+        _assert_error_cut(rep)
 
 
-@pytest.mark.xfail(strict=True, reason="issue 15, open: the cortex factor is fitted 2.12 against the planted 3. "
+@pytest.mark.xfail(strict=True, reason="issue 15, open: on the mini scene a 3x stiffer cortex and a stiffer base "
+                   "leave the same curve at this scatter. With the base range widened to 4.0e7-6.4e7 N/m^3, as "
+                   "the withheld verdict asks, the base alone fits 6.39e7 and the residual is within its null "
+                   "(p 0.16): nothing is added (2026-12-22, docs/loop.md)")
+def test_planted_cortex_stiffness_is_named_once_the_base_range_is_widened(sims):
+    cfg = _config(sims, free="bond.normal_stiffness_per_area=4.0e7:6.4e7")
+    rep = lp.run_loop(cfg, _specimens(sims, planted="cortex_stiffness", give_diameter=True),
+                      log=lambda *a: None).report
+    assert rep["effect"] == "cortex_stiffness"
+
+
+@pytest.mark.xfail(strict=True, reason="issue 15, open: since 2026-12-22 not named on this draw (the test above). Before, "
+                   "the cortex factor was fitted 2.12 against the planted 3. "
                    "With the surrogate's level error in the bootstrap its interval is 1.03-2.95 (before 1.29-2.84); "
                    "on the rng-6 draw it covers (1.18-3.07). Simulated with 6 seeds, points 0.1 apart in the "
                    "factor score chi2 1.8 and 8.1, so the data do not pin it; a local design around the fit "

@@ -71,3 +71,90 @@ def test_pair_tables_hold_every_pair_within_the_skin_once_at_its_owner(serial):
     # the very large sphere went through the second search, the rest through the kept partners
     assert cnt.max() > CANDIDATE_WIDTH
     assert np.count_nonzero(cnt <= CANDIDATE_WIDTH) > 0.9 * len(cnt)
+
+
+def mini_positions(overrides, steps=1500, every=500):
+    from tdem.scene import load_scene
+
+    sim = Simulation(load_scene("scenes/orss_mini.toml", overrides))
+    out = []
+    for _ in range(steps // every):
+        sim.step(every)
+        out.append(sim.positions_m().copy())
+    return out, sim
+
+
+def test_the_skin_does_not_change_a_runs_bits():
+    # a wider skin lists more candidates, rebuilds at other times and from other cells: the
+    # forces are summed in partner order all the same
+    narrow, a = mini_positions(["simulation.neighbour_skin_fraction=0.3", "simulation.adaptive_skin=false"])
+    wide, b = mini_positions(["simulation.neighbour_skin_fraction=0.9", "simulation.adaptive_skin=false"])
+    assert a.n_rebuilds > b.n_rebuilds
+    assert int(b.engine.read("n_pairs")[0]) > int(a.engine.read("n_pairs")[0])
+    for x, y in zip(narrow, wide):
+        assert np.array_equal(x, y)
+
+
+def gas(adaptive, steps=3000):
+    """Spheres flying at about 3 m/s in all directions, some colliding: a table lasts a few steps."""
+    rng = np.random.default_rng(7)
+    n = 120
+    x = rng.uniform(0.0, 0.012, (n, 3))
+    keep = [0]
+    for i in range(1, n):
+        if np.min(np.linalg.norm(x[keep] - x[i], axis=1)) > 2.4e-3:
+            keep.append(i)
+    x = x[keep]
+    v = rng.normal(0.0, 3.0, x.shape)
+    scene = particle_scene(x, np.full(len(x), 1.0e-3), v, restitution=0.8, friction=0.3, dt=1.0e-6, skin=0.05)
+    scene = replace(scene, simulation=replace(scene.simulation, adaptive_skin=adaptive))
+    sim = Simulation(scene)
+    sim.step(steps)
+    return sim, v
+
+
+def test_a_table_rebuilt_every_few_steps_gets_a_wider_skin_and_the_same_bits():
+    from tdem.engine import skin
+
+    (fixed, v0), (adapted, _) = gas(False), gas(True)
+    # spheres collided (with friction: the tangential history is carried between tables)
+    assert np.count_nonzero(np.linalg.norm(fixed.state()["velocity"] - v0, axis=1) > 0.1) > 10
+    assert np.array_equal(fixed.positions_m(), adapted.positions_m())
+    assert np.array_equal(fixed.state()["angular_velocity"], adapted.state()["angular_velocity"])
+    scene_skin = fixed.model.skin_m
+    assert fixed.engine.largest_skin_m(0) == scene_skin
+    assert adapted.engine.largest_skin_m(0) == pytest.approx(skin.MAX_FACTOR * scene_skin)
+    assert adapted.n_rebuilds < 0.5 * fixed.n_rebuilds
+
+
+class _Model:
+    def __init__(self, radius, skin_m, capacity):
+        from types import SimpleNamespace
+
+        self.skin_m, self.pair_capacity = skin_m, capacity
+        self.assembly = SimpleNamespace(radius=np.asarray(radius))
+
+
+def test_skin_control_grows_to_its_cap_stops_at_the_pair_table_and_shrinks_back():
+    from tdem.engine import skin
+
+    r = np.full(100, 1.0e-3)
+    ctl = skin.SkinControl([_Model(r, 1.0e-4, 10_000), _Model(r, 1.0e-4, 300)])
+    often = skin.WINDOW_STEPS // skin.GROW_BELOW_STEPS + 1
+    rebuilds, active = np.zeros(2, int), np.ones(2, int)
+    grown = []
+    for _ in range(8):
+        rebuilds += often
+        grown.append(ctl.changes(rebuilds, np.array([200, 200]), active))
+    widths = [c[0].skin_m for c in grown if c]
+    assert widths[0] == pytest.approx(skin.GROWTH * 1.0e-4) and grown[0][0].rebuild_now
+    assert max(widths) == pytest.approx(skin.MAX_FACTOR * 1.0e-4)
+    # the second replica's table of 300 would pass half full: it keeps the scene's skin
+    assert all(c.replica == 0 for changes in grown for c in changes)
+    # a wider cell keeps the 27-cell search for a sphere of the bulk
+    assert grown[0][0].cell_m == pytest.approx(2.0e-3 + skin.GROWTH * 1.0e-4)
+    assert set(grown[0][0].reach) == {1}
+    # rare rebuilds: back to the scene's skin, no rebuild needed for a narrower one
+    narrower = [ctl.changes(rebuilds, np.array([200, 200]), active) for _ in range(8)]
+    assert not any(c.rebuild_now for changes in narrower for c in changes)
+    assert ctl.replicas[0].skin_m == pytest.approx(1.0e-4)

@@ -20,6 +20,7 @@ from tdem.engine.bond_law import bond_constants, bond_parameters
 from tdem.engine.model import Model
 from tdem.engine.runtime import cpu_thread_count, ensure_runtime
 from tdem.engine.scope import MAX_WORKERS
+from tdem.engine.skin import SkinControl
 from tdem.errors import BackendError, SceneError, SimulationAborted
 
 # Measured crossover on 2 CPU threads (docs/benchmarks.md, section 1): the serial
@@ -153,6 +154,7 @@ class Engine:
                 raise SceneError(f"{first.source}: simulation.cpu_workers = {first.cpu_workers} is more than the "
                                  f"{MAX_WORKERS} workers one run can be split between; use at most {MAX_WORKERS}")
             self.split_workers = int(first.cpu_workers)
+        self.skin = SkinControl(self.models, enabled=all(model.adaptive_skin for model in self.models))
         self._launch(initialise, s)
 
     # ------------------------------------------------------------------ set-up
@@ -265,21 +267,51 @@ class Engine:
 
     # ------------------------------------------------------------------ stepping
     def advance(self, n: int):
-        """n steps of every active replica."""
+        """n steps of every active replica, in pieces that end where the skin control looks (skin.py)."""
+        n = int(n)
+        while n > 0:
+            piece = min(n, self.skin.steps_to_window_end())
+            self._steps(piece)
+            n -= piece
+            self.skin.steps += piece
+            if self.skin.at_window_end():
+                self._adapt_skin()
+        self.touch()
+
+    def _steps(self, n: int):
         from tdem.engine.stepper import step_parallel, steps_per_replica, steps_serial, steps_workers
 
         kernel = self.kernel
         if kernel == "workers":
-            self._launch(steps_workers, self.s, int(n), self.split_workers)
+            self._launch(steps_workers, self.s, n, self.split_workers)
         elif kernel == "per_replica":
-            self._launch(steps_per_replica, self.s, int(n), min(self.R, self.threads))
+            self._launch(steps_per_replica, self.s, n, min(self.R, self.threads))
         elif kernel == "serial":
-            self._launch(steps_serial, self.s, int(n))
-        elif int(n) > 0:
+            self._launch(steps_serial, self.s, n)
+        elif n > 0:
             self._launch(step_parallel, self.s)       # the first call compiles
-            for _ in range(int(n) - 1):
+            for _ in range(n - 1):
                 step_parallel(self.s)
-        self.touch()
+
+    def _adapt_skin(self):
+        s, f = self.s, self.fdtype
+        changes = self.skin.changes(s.n_rebuilds.to_numpy(), s.n_pairs.to_numpy(), s.active.to_numpy())
+        if not changes:
+            return
+        skin, cell, reach = s.skin.to_numpy(), s.cell_size.to_numpy(), s.reach.to_numpy()
+        for c in changes:
+            skin[c.replica], cell[c.replica] = c.skin_m, c.cell_m
+            reach[self.p_lo[c.replica]:self.p_hi[c.replica]] = c.reach
+            if c.rebuild_now:
+                s.flag_rebuild[c.replica] = 1
+                s.any_rebuild[None] = 1
+        s.skin.from_numpy(skin.astype(f))
+        s.cell_size.from_numpy(cell.astype(f))
+        s.reach.from_numpy(reach.astype(np.int32))
+
+    def largest_skin_m(self, replica: int) -> float:
+        """The widest skin the replica's tables have had (the scene's unless skin.py widened it)."""
+        return float(self.skin.replicas[replica].largest_skin_m)
 
     @property
     def kernel(self) -> str:

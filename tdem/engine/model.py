@@ -56,6 +56,7 @@ class Model:
     cpu_workers: Optional[int]            # split one run between this many CPU threads (stepper.steps_workers)
     max_neighbours: int
     skin_m: float
+    adaptive_skin: bool
     cell_size_m: float
     origin_m: np.ndarray
     reach: np.ndarray

@@ -138,34 +138,44 @@ def found_in_cell(s: ti.template(), i: ti.i32, j: ti.i32, c, x_i, r_i: float, cu
 
 
 @ti.func
+def search_partners(s: ti.template(), i: ti.i32, r: ti.i32, into_table: ti.template(), k0: ti.i32) -> ti.i32:
+    """Particle i's partners in search order, and how many: the first CANDIDATE_WIDTH kept in
+    found_j (into_table False), or all written to the pair table from slot k0 (True)."""
+    ci = s.cell_of[i]
+    nc = s.reach[i]
+    x_i = s.x[i]
+    r_i = s.r[i]
+    cut_base = r_i + s.skin[r]
+    cnt = 0
+    for dx in range(-nc, nc + 1):
+        for dy in range(-nc, nc + 1):
+            for dz in range(-nc, nc + 1):
+                c = ci + ti.Vector([dx, dy, dz])
+                h = bucket(s, r, c)
+                for q in range(s.cell_start[h], s.cell_start[h + 1]):
+                    j = s.cell_items[q]
+                    # a branch on the combined test is well predicted (few are found)
+                    if found_in_cell(s, i, j, c, x_i, r_i, cut_base) == 1:
+                        if ti.static(into_table):
+                            s.pair_j[k0 + cnt] = j
+                        else:
+                            if cnt < CANDIDATE_WIDTH:
+                                s.found_j[i, cnt] = j
+                        cnt += 1
+    return cnt
+
+
+@ti.func
 def count_pairs(s: ti.template(), r0: ti.i32, mode: ti.template()):
     """Search each particle's cells once: its pair count, and its first CANDIDATE_WIDTH partners
-    kept in found_j in search order, so that fill_pairs copies them instead of searching again."""
+    kept in found_j, so that fill_pairs copies them instead of searching again."""
     gate = rebuild_gate(s, r0, mode)
     p_lo, p_hi = particle_span(s, r0, mode)
     rep_lo, rep_hi = replica_span(s, r0, mode)
     for i in range(p_lo, p_lo + (p_hi - p_lo) * gate):
         r = s.rep[i]
         if s.flag_rebuild[r] == 1:
-            ci = s.cell_of[i]
-            nc = s.reach[i]
-            x_i = s.x[i]
-            r_i = s.r[i]
-            cut_base = r_i + s.skin[r]
-            cnt = 0
-            for dx in range(-nc, nc + 1):
-                for dy in range(-nc, nc + 1):
-                    for dz in range(-nc, nc + 1):
-                        c = ci + ti.Vector([dx, dy, dz])
-                        h = bucket(s, r, c)
-                        for q in range(s.cell_start[h], s.cell_start[h + 1]):
-                            j = s.cell_items[q]
-                            # a branch on the combined test is well predicted (few are found)
-                            if found_in_cell(s, i, j, c, x_i, r_i, cut_base) == 1:
-                                if cnt < CANDIDATE_WIDTH:
-                                    s.found_j[i, cnt] = j
-                                cnt += 1
-            s.own_cnt[i] = cnt
+            s.own_cnt[i] = search_partners(s, i, r, False, 0)
     sync_if(s, mode, gate)
     # offsets inside each replica's segment, which starts at q_lo: serial per replica
     for r in range(rep_lo, rep_lo + (rep_hi - rep_lo) * gate):
@@ -185,7 +195,7 @@ def count_pairs(s: ti.template(), r0: ti.i32, mode: ti.template()):
 
 @ti.func
 def fill_pairs(s: ti.template(), r0: ti.i32, mode: ti.template()):
-    """Each particle's pairs in its slots of the table, in search order, with their history.
+    """Each particle's pairs in its slots of the table, sorted by partner, with their history.
 
     A particle with more than CANDIDATE_WIDTH pairs (a few large spheres) searches again.
     """
@@ -201,22 +211,11 @@ def fill_pairs(s: ti.template(), r0: ti.i32, mode: ti.template()):
                 for q in range(cnt):
                     s.pair_j[k0 + q] = s.found_j[i, q]
             else:
-                ci = s.cell_of[i]
-                nc = s.reach[i]
-                x_i = s.x[i]
-                r_i = s.r[i]
-                cut_base = r_i + s.skin[r]
-                k = k0
-                for dx in range(-nc, nc + 1):
-                    for dy in range(-nc, nc + 1):
-                        for dz in range(-nc, nc + 1):
-                            c = ci + ti.Vector([dx, dy, dz])
-                            h = bucket(s, r, c)
-                            for q in range(s.cell_start[h], s.cell_start[h + 1]):
-                                j = s.cell_items[q]
-                                if found_in_cell(s, i, j, c, x_i, r_i, cut_base) == 1:
-                                    s.pair_j[k] = j
-                                    k += 1
+                search_partners(s, i, r, True, k0)
+            # partners in index order, not in search order: the order in which a particle's
+            # forces are summed is then the same whenever the table is built and whatever the
+            # skin or the cell size, so neither changes a run's bits (tests/test_neighbours.py)
+            sort_segment(s.pair_j, k0, k0 + cnt)
             for k in range(k0, k0 + cnt):
                 # carry the tangential history of a pair that persists
                 j = s.pair_j[k]

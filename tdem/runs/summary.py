@@ -47,6 +47,8 @@ class RunSummary:
     wall_time_s: Optional[float] = None
     particle_steps_per_s: Optional[float] = None
     neighbour_rebuilds: Optional[int] = None
+    neighbour_skin_m: Optional[float] = None
+    largest_neighbour_skin_m: Optional[float] = None
     stalk: Optional[Dict[str, Any]] = None
     solid_fraction: Optional[float] = None
     bonds: Optional[int] = None

@@ -68,6 +68,8 @@ class SimulationConfig:
                                                   "the run", None, key="output_interval")
     neighbour_skin_fraction: float = quantity("dimensionless", POSITIVE, "Verlet skin of the neighbour lists, "
                                               "as a fraction of the smallest radius", 0.3)
+    adaptive_skin: bool = flag("widen the Verlet skin (up to 4x) while the neighbour tables are rebuilt every few "
+                               "steps, as after rupture: the same results with fewer rebuilds", True)
     max_neighbours: int = integer(AT_LEAST_ONE, "width of the fixed per-particle neighbour tables (contacts j > i)",
                                   24)
     density_scale: float = quantity("dimensionless", AT_LEAST_ONE, "mass scaling for quasi-static runs: density "
