@@ -6,8 +6,8 @@
 Each pair runs ``python -m tdem run SCENE --quiet`` once with the other checkout
 first on ``PYTHONPATH`` and once with this one (A B A B ...), so a drift of the
 machine's speed hits both alike. Per run: the wall time of the whole process,
-the stepping time, steps and neighbour rebuilds from summary.json; per pair the
-ratio this / other, and whether the two curves are the same bytes.
+the stepping time, steps, neighbour rebuilds and the rupture from summary.json;
+per pair the ratio this / other, and whether the two curves are the same bytes.
 """
 from __future__ import annotations
 
@@ -31,7 +31,8 @@ def one_run(tree: Path, scene: str, sets, out: Path) -> dict:
     for s in sets:
         cmd += ["--set", s]
     t0 = time.perf_counter()
-    proc = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    # run outside both trees: `python -m` puts the working folder first on sys.path
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd=out.parent)
     wall = time.perf_counter() - t0
     if proc.returncode != 0:
         raise SystemExit(f"{tree}: tdem run failed ({proc.returncode}): {proc.stderr.strip().splitlines()[-1:]}")
@@ -39,6 +40,8 @@ def one_run(tree: Path, scene: str, sets, out: Path) -> dict:
     return {"process_wall_s": wall, "stepping_s": summary["wall_time_s"], "steps": summary["steps"],
             "neighbour_rebuilds": summary["neighbour_rebuilds"],
             "largest_neighbour_skin_m": summary.get("largest_neighbour_skin_m"),
+            "rupture_force_N": summary.get("rupture_force_N"),
+            "rupture_displacement_mm": summary.get("rupture_displacement_mm"),
             "curve": (out / "curve.csv").read_bytes()}
 
 
@@ -67,7 +70,9 @@ def main(argv=None) -> int:
             print(f"pair {k + 1}: this {a['process_wall_s']:.1f} s ({a['neighbour_rebuilds']} rebuilds), other "
                   f"{b['process_wall_s']:.1f} s ({b['neighbour_rebuilds']} rebuilds); this/other "
                   f"{row['ratio_process_wall']:.3f} whole process, {row['ratio_stepping']:.3f} stepping; "
-                  f"same curve: {row['same_curve']}", flush=True)
+                  f"same curve: {row['same_curve']}; rupture {a['rupture_force_N']} N at "
+                  f"{a['rupture_displacement_mm']} mm against {b['rupture_force_N']} N at "
+                  f"{b['rupture_displacement_mm']} mm", flush=True)
     result = {"scene": args.scene, "sets": args.set, "other": str(other), "pairs": rows,
               "median_ratio_process_wall": common.median([r["ratio_process_wall"] for r in rows]),
               "median_ratio_stepping": common.median([r["ratio_stepping"] for r in rows]),

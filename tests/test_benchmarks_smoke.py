@@ -86,3 +86,12 @@ def test_whole_run_against_the_same_tree_gives_the_same_curve(tmp_path):
     assert pair["same_curve"]
     assert pair["this"]["steps"] == pair["other"]["steps"] > 0
     assert pair["this"]["neighbour_rebuilds"] == pair["other"]["neighbour_rebuilds"]
+
+
+def test_rebuild_ab_against_the_same_tree_builds_the_same_pairs(tmp_path):
+    out = tmp_path / "rebuild.json"
+    _run([str(REPO / "benchmarks" / "rebuild_ab.py"), str(REPO / "scenes" / "orss_mini.toml"), "--other", str(REPO),
+          "--reps", "2", "--out", str(out)], tmp_path, timeout=300)
+    report = json.loads(out.read_text())
+    assert report["same_pair_sets"] and report["pairs"] > 0
+    assert len(report["rebuild_this_s"]) == len(report["rebuild_other_s"]) == 2
