@@ -41,6 +41,7 @@ def main(argv=None) -> int:
     from tdem.engine.forces import compute_forces
     from tdem.engine.integrator import kick_drift
     from tdem.engine.neighbours import rebuild_neighbours
+    from tdem.engine.scope import ALL
     from tdem.engine.simulation import Simulation
     from tdem.scene import load_scene
 
@@ -52,15 +53,15 @@ def main(argv=None) -> int:
 
     @ti.kernel
     def k_kick(s: ti.template()):
-        kick_drift(s, 0, False)
+        kick_drift(s, 0, ALL)
 
     @ti.kernel
     def k_rebuild(s: ti.template()):
-        rebuild_neighbours(s, 0, False)
+        rebuild_neighbours(s, 0, ALL)
 
     @ti.kernel
     def k_forces(s: ti.template()):
-        compute_forces(s, 0, False, 1.0)
+        compute_forces(s, 0, ALL, 1.0)
 
     @ti.kernel
     def k_empty():
