@@ -3,7 +3,7 @@
 The table must hold every pair within r_i + r_j + skin exactly once, at its owner (the
 larger sphere, ties to the lower index), and the reverse table every pair at its partner.
 The packing mixes three sizes so that large spheres search several cells and one sphere
-has more partners than a search keeps for the fill (scope.CANDIDATE_WIDTH), which then
+has more partners than a search keeps for the fill (neighbours.CANDIDATE_WIDTH), which then
 searches again.
 """
 from dataclasses import replace
@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from conftest import particle_scene
-from tdem.engine.scope import CANDIDATE_WIDTH
+from tdem.engine.neighbours import CANDIDATE_WIDTH
 from tdem.engine.simulation import Simulation
 
 

@@ -8,8 +8,9 @@ larger sphere, ties to the lower index), whose search radius 2 r + skin
 covers every smaller partner. Each particle searches once: the count keeps
 its first partners, which the fill copies into the table.
 
-All orders are fixed (buckets and reverse tables are sorted), so a rebuild
-gives the same tables whatever the thread count.
+All orders are fixed (buckets, each particle's partners and the reverse
+tables are sorted), so a rebuild gives the same tables whatever the thread
+count, the moment of the build, the skin or the cell size.
 
 The phases are ``ti.func``s whose loops run (range) x gate times
 (``scope.rebuild_gate``): the step kernel calls them every step and they do
@@ -20,8 +21,11 @@ rebuilds only when one of its own particles asks, exactly as it would alone.
 """
 import taichi as ti
 
-from tdem.engine.scope import (CANDIDATE_WIDTH, bucket_span, clear_gate, particle_span, rebuild_gate, replica_span,
-                               slot_span, sync_if)
+from tdem.engine.scope import bucket_span, clear_gate, particle_span, rebuild_gate, replica_span, slot_span, sync_if
+
+# partners a search keeps per particle for the table's fill (count_pairs); a particle with more
+# searches again. The paper stalk's spheres own 4.2 partners on average, its cortex spheres up to 29.
+CANDIDATE_WIDTH = 16
 
 
 @ti.func

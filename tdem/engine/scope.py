@@ -39,9 +39,6 @@ BOND_CHUNK = 128
 # the pair and bond loops run between the same two barriers, so they claim from separate lanes
 LANE_PARTICLES = 0
 LANE_BONDS = 1
-# partners a neighbour search keeps per particle for the table's fill (neighbours.count_pairs);
-# a particle with more searches again. The paper stalk's pith spheres own at most about 10.
-CANDIDATE_WIDTH = 16
 # each worker counts its dynamic loops in its own cache line (16 i32)
 MAX_WORKERS = 256
 GEN_STRIDE = 16

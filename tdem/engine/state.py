@@ -19,7 +19,8 @@ so forces are gathered per particle with no float atomics.
 import taichi as ti
 
 from tdem.engine.bond_law import BOND_CONSTANTS
-from tdem.engine.scope import BOND_CHUNK, CANDIDATE_WIDTH, GEN_STRIDE, MAX_WORKERS, PARTICLE_CHUNK
+from tdem.engine.neighbours import CANDIDATE_WIDTH
+from tdem.engine.scope import BOND_CHUNK, GEN_STRIDE, MAX_WORKERS, PARTICLE_CHUNK
 
 
 @ti.data_oriented
@@ -101,8 +102,8 @@ class State:
         self.cell_start = ti.field(ti.i32, R * H + 1)
         self.cell_fill = ti.field(ti.i32, R * H)
         self.cell_items = ti.field(ti.i32, N)
-        # the first partners each search found, and a spare last column (neighbours.count_pairs)
-        self.found_j = ti.field(ti.i32, (N, CANDIDATE_WIDTH + 1))
+        # the first partners each search found (neighbours.count_pairs)
+        self.found_j = ti.field(ti.i32, (N, CANDIDATE_WIDTH))
 
         # owned pairs (CSR) and their state
         self.own_cnt = ti.field(ti.i32, N)
