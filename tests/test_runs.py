@@ -106,6 +106,33 @@ def test_store_serves_a_finished_run_without_running_it_again(tmp_path):
     assert len(counting_runner.calls) == 3
 
 
+def racing_runner(spec, out_dir):
+    # The second of two loops sharing a cache folder: it checked the cache before the first loop
+    # finished this run, and starts it only now, after the first has finished and published.
+    # A run's start removes the summary in its folder (tdem run does): written in place, that
+    # deleted the summary the first loop was about to read.
+    if racing_runner.first_loop is not None:
+        first, racing_runner.first_loop = racing_runner.first_loop, None
+        racing_runner.seen_by_first = first.simulate(SCENE, [list(spec.overrides)])
+    (out_dir / "summary.json").unlink(missing_ok=True)
+    racing_runner.published_meanwhile = FolderStore(racing_runner.root).get(spec.run_id)
+    return analytic_runner(RunSpec(spec.run_id, spec.scene_path, ("x=2",)), out_dir)
+
+
+def test_two_loops_sharing_a_cache_folder_never_remove_each_others_runs(tmp_path):
+    racing_runner.root = tmp_path
+    racing_runner.first_loop = SimCache(tmp_path, runner=racing_runner)
+    second = SimCache(tmp_path, runner=racing_runner)
+    got = second.simulate(SCENE, [["simulation.seed=1"]])
+    first = racing_runner.seen_by_first
+    assert first[0].summary.rupture_force_N == 5.0 and not first[0].cached
+    # while the second loop ran, the first one's finished run stayed in place, complete
+    assert racing_runner.published_meanwhile is not None and racing_runner.published_meanwhile.complete
+    assert got[0].summary == first[0].summary and got[0].scene_hash == first[0].scene_hash
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".staging", got[0].scene_hash]
+    assert list((tmp_path / ".staging").iterdir()) == []
+
+
 def test_a_stand_in_runner_never_answers_for_the_simulation():
     key = scene_key(SCENE, ["simulation.seed=1"])
     assert SimCache("unused", runner=counting_runner).key(SCENE, ["simulation.seed=1"]) == \
