@@ -385,9 +385,11 @@ def test_planted_cortex_stiffness_with_measured_diameters(sims):
 
 
 @pytest.mark.xfail(strict=True, reason="issue 15, open: on the mini scene a 3x stiffer cortex and a stiffer base "
-                   "leave the same curve at this scatter. With the base range widened to 4.0e7-6.4e7 N/m^3, as "
-                   "the withheld verdict asks, the base alone fits 6.39e7 and the residual is within its null "
-                   "(p 0.16): nothing is added (2026-12-22, docs/loop.md)")
+                   "leave the same curve. With the base range widened to 4.0e7-6.4e7 N/m^3, as the withheld "
+                   "verdict asks, the base alone fits 6.39e7 and the residual is within its null (p 0.16). "
+                   "Simulated directly with 20 fit specimens, the truth scores chi2 14.7 on 12 bins and a 1.63x "
+                   "stiffer base with the cortex unchanged 14.8 (docs/loop_cases/specimen_count.py cortex; "
+                   "docs/loop.md)")
 def test_planted_cortex_stiffness_is_named_once_the_base_range_is_widened(sims):
     cfg = _config(sims, free="bond.normal_stiffness_per_area=4.0e7:6.4e7")
     rep = lp.run_loop(cfg, _specimens(sims, planted="cortex_stiffness", give_diameter=True),
@@ -564,10 +566,11 @@ def test_two_chain_effects_at_once_name_no_wrong_effect(sims):
     assert rep["second_effect"] is None or rep["second_effect"]["name"] in pair - {rep["effect"]}
 
 
-@pytest.mark.xfail(strict=True, reason="issue 15, open: at this scatter the pair is not told apart from a "
-                   "larger toe: the toe is named (1.6 mm, the frame's share in its size); fitted together "
-                   "the pair lands near the truth (1.37 mm, 0.25 mm/N) but gains chi2 2.8 over the toe alone "
-                   "against a second-effect threshold of 19 (docs/loop.md)")
+@pytest.mark.xfail(strict=True, reason="issue 15, open: on five specimens the pair is not told apart from a "
+                   "larger toe: the toe is named (1.6 mm, the frame's share in its size). On fresh packings the "
+                   "frame is added as the second effect, sized within its sd of 0.3 mm/N, in 0 of 6 draws with 5 "
+                   "fit specimens, 2 of 6 with 10, and 0-3 of 3 with 12-20 depending on the centre packings "
+                   "(docs/loop_cases/specimen_count.py pair; docs/loop.md)")
 def test_two_chain_effects_at_once_are_both_named(sims):
     rep = _frame_and_toe_report(sims)
     assert {rep["effect"], (rep["second_effect"] or {}).get("name")} == {"seating_toe", "frame_compliance"}
