@@ -378,7 +378,7 @@ def test_planted_cortex_stiffness_with_measured_diameters(sims):
     if rep["effect"] is None:
         assert rep["withheld"].startswith("cortex_stiffness passes the gate, but with it base parameter(s) "
                                           "bond.normal_stiffness_per_area still sit at a bound")
-        assert "widen --free" in rep["withheld"]
+        assert "widen --free and run again (e.g. --free bond.normal_stiffness_per_area=4e+07:6.4e+07)" in rep["withheld"]
     else:
         assert rep["effect"] == "cortex_stiffness" and rep["at_bound_with_effect"] == []
         _assert_error_cut(rep)

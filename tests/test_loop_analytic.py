@@ -373,6 +373,24 @@ def test_base_parameter_at_its_bound_blocks_attribution():
     assert ("sit at a bound" in rep["withheld"]) or ("simulated check disagrees" in rep["withheld"]), rep["withheld"]
 
 
+def test_a_base_parameter_at_its_bound_gets_a_range_to_paste_back():
+    from tdem.loop import catalogue as cat
+    from tdem.loop.free import CENTRE_MOVED, widen_suggestion
+
+    kn = cat.FreeParam("bond.normal_stiffness_per_area", "N/m^3", 4.0e7, 5.2e7, 4.61e7, (4.0e7, 5.2e7), "base")
+    # the bound it sits at moves out by the range's width, the other stays
+    assert widen_suggestion(kn, 5.2e7) == "bond.normal_stiffness_per_area=4e+07:6.4e+07"
+    assert widen_suggestion(kn, 4.0e7) == "bond.normal_stiffness_per_area=2.8e+07:5.2e+07"
+    # a positive lower bound is at most halved: a stiffness stays positive
+    wide = cat.FreeParam("bond.normal_stiffness_per_area", "N/m^3", 1e7, 5e7, 2e7, (1e7, 5e7), "base")
+    assert widen_suggestion(wide, 1e7) == "bond.normal_stiffness_per_area=5e+06:5e+07"
+    # a centre the user moved (LO:MID:HI) is kept, so the centre runs are the same
+    moved = cat.FreeParam("bond.contact_radius_factor", "-", 1.05, 1.2, 1.1, (1.05, 1.2), CENTRE_MOVED)
+    assert widen_suggestion(moved, 1.2) == "bond.contact_radius_factor=1.05:1.1:1.35"
+    back = lp.parse_free(widen_suggestion(kn, 5.2e7))
+    assert (back.lower, back.upper) == (4.0e7, 6.4e7)
+
+
 def test_a_chain_effect_fitted_at_its_cap_is_refitted_in_a_wider_range():
     # A seating toe's range is capped at half the mean measured rupture displacement (here
     # 1.62 mm). A 2.4 mm toe was fitted at the cap, 1.62 mm, with the cap as its size

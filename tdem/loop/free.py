@@ -132,6 +132,22 @@ def default_free(scene_path, keys: Optional[Sequence[str]] = None, base_override
     return out
 
 
+def widen_suggestion(p: cat.FreeParam, value: float) -> str:
+    """``KEY=LO:HI`` for ``--free`` when base parameter ``p`` was fitted at a bound of its range:
+    that bound moved out by the range's width (a positive lower bound at most halved, so a
+    stiffness stays positive); the other bound, and a moved centre, kept."""
+    width = p.upper - p.lower
+    lo, hi = p.lower, p.upper
+    if p.bound_side(value) == "upper":
+        hi = p.upper + width
+    elif p.lower > 0 and p.lower - width <= 0:
+        lo = 0.5 * p.lower
+    else:
+        lo = p.lower - width
+    mid = f"{p.reference:.4g}:" if p.description == CENTRE_MOVED else ""
+    return f"{p.name}={lo:.4g}:{mid}{hi:.4g}"
+
+
 def override_value(p: cat.FreeParam, v: float) -> str:
     return repr(float(v)) if p.unit in ("scene unit", "-", "scene") else f"{float(v)!r} {p.unit}"
 

@@ -16,6 +16,7 @@ from scipy import stats
 from tdem.loop import catalogue as cat
 from tdem.loop.curves import bin_means
 from tdem.loop.surrogate import curve_on_grid
+from tdem.loop.free import widen_suggestion
 from tdem.loop.fit import AIC_TIE, Fit, Model, Objective, adequate, cv_chi2, fit_model, pooled_variance
 
 if TYPE_CHECKING:
@@ -367,11 +368,13 @@ def choose_winner(results: Sequence[dict], cands: Sequence[cat.Candidate], fits:
     # A base fit pinned to a bound is what a missing effect does (a toe softens it); the
     # effect explains it when its refit brings the base parameters inside their range.
     # If the refit is pinned too, the effect may stand in for the missing range instead.
-    base_stuck = [q for q in fits[winner.name].at_bound if any(q == b.name for b in base)]
+    values = fits[winner.name].values
+    base_stuck = [b for b in base if b.name in fits[winner.name].at_bound]
     if base_stuck:
         withheld = (f"{winner.name} passes the gate, but with it base parameter(s) "
-                    f"{', '.join(base_stuck)} still sit at a bound of their range: the effect may "
-                    f"stand in for the missing range; widen --free and run again")
+                    f"{', '.join(b.name for b in base_stuck)} still sit at a bound of their range: the effect may "
+                    f"stand in for the missing range; widen --free and run again (e.g. "
+                    + ", ".join(f"--free {widen_suggestion(b, values[b.name])}" for b in base_stuck) + ")")
         log(f"not added: {withheld}")
         return Choice(None, tied, withheld)
     if stuck:

@@ -62,7 +62,7 @@ from tdem.loop.config import MIN_CENTRE_SEEDS, LoopConfig, centre_seeds, default
 from tdem.loop.curves import CurveSet, cell_means, contact_zeroed, errors, scalar_residuals, scalars
 from tdem.loop.effects import estimate_noise_sd
 from tdem.loop.fit import Fit, Model, Objective, adequate, fit_model
-from tdem.loop.free import CENTRE_MOVED, override_value, resolve_free
+from tdem.loop.free import CENTRE_MOVED, override_value, resolve_free, widen_suggestion
 from tdem.loop.simcache import SimCache
 from tdem.loop.surrogate import CurveSurrogate, build_surrogate, curve_on_grid, design_overrides
 from tdem.loop.verify import verify
@@ -423,9 +423,10 @@ def fit_base(cfg: LoopConfig, meas: MeasuredSet, des: Design, log) -> BaseStage:
         + ("" if sur.n_seeds >= 2 * n_fit else
            f" (give at least {2 * n_fit} --seeds, twice the fit specimens, to keep it from making false discoveries)"))
     stuck = list(base_fit.at_bound)
-    for name in stuck:
-        log(f"base parameter {name} is at a bound of its range: widen --free {name}=LO:HI; "
-            f"no effect is attributed until it is inside")
+    for p in des.base:
+        if p.name in stuck:
+            log(f"base parameter {p.name} is at a bound of its range: widen it, e.g. --free "
+                f"{widen_suggestion(p, base_fit.values[p.name])}; no effect is attributed until it is inside")
     return BaseStage(obj, base_model, base_fit, zeroed_centre, stuck)
 
 
