@@ -125,8 +125,14 @@ def sims(tmp_path_factory):
 
 def _specimens(cache_dir, planted="none", chain=(), rng_seed=5, noise_sd_N=0.01, give_diameter=False):
     curves = SimCache(cache_dir).simulate(SCENE, _measured_sets(planted))
+    return specimens_from(curves, planted, chain, rng_seed, noise_sd_N, give_diameter)
+
+
+def specimens_from(curves, name, chain=(), rng_seed=5, noise_sd_N=0.01, give_diameter=False):
+    """"Measured" specimens made from simulated curves as every planted case here makes them
+    (also docs/loop_cases/specimen_count.py): diameters from N(15 mm, 0.2 mm), load-cell noise."""
     rng = np.random.default_rng(rng_seed)
-    return [syn.make_specimen(f"{planted}{i}", c.displacement_mm, c.force_N, rng, 15.0,
+    return [syn.make_specimen(f"{name}{i}", c.displacement_mm, c.force_N, rng, 15.0,
                               diameter_sd_mm=0.2, chain=list(chain), noise_sd_N=noise_sd_N,
                               give_diameter=give_diameter)
             for i, c in enumerate(curves)]
@@ -387,9 +393,10 @@ def test_planted_cortex_stiffness_with_measured_diameters(sims):
 @pytest.mark.xfail(strict=True, reason="issue 15, open: on the mini scene a 3x stiffer cortex and a stiffer base "
                    "leave the same curve. With the base range widened to 4.0e7-6.4e7 N/m^3, as the withheld "
                    "verdict asks, the base alone fits 6.39e7 and the residual is within its null (p 0.16). "
-                   "Simulated directly with 20 fit specimens, the truth scores chi2 14.7 on 12 bins and a 1.63x "
-                   "stiffer base with the cortex unchanged 14.8 (docs/loop_cases/specimen_count.py cortex; "
-                   "docs/loop.md)")
+                   "Simulated directly with 20 fit specimens and scored by the loop's objective, the truth "
+                   "scores chi2 9.4 on 12 bins, the base 1.63x stiffer with the cortex unchanged 13.2 and the "
+                   "base 1.39x stiffer with the cortex 1.48x 9.0: the curves fix a combination, not the factor "
+                   "(docs/loop_cases/specimen_count.py cortex; docs/loop.md)")
 def test_planted_cortex_stiffness_is_named_once_the_base_range_is_widened(sims):
     cfg = _config(sims, free="bond.normal_stiffness_per_area=4.0e7:6.4e7")
     rep = lp.run_loop(cfg, _specimens(sims, planted="cortex_stiffness", give_diameter=True),

@@ -29,8 +29,8 @@ sys.path.insert(0, str(ROOT))
 import test_loop as t  # noqa: E402
 from tdem.loop import effects as fx  # noqa: E402
 from tdem.loop import loop as lp  # noqa: E402
-from tdem.loop import synthetic as syn  # noqa: E402
-from tdem.loop.curves import bin_means, contact_zeroed  # noqa: E402
+from tdem.loop.curves import contact_zeroed  # noqa: E402
+from tdem.loop.fit import Objective  # noqa: E402
 from tdem.loop.simcache import SimCache  # noqa: E402
 from tdem.loop.surrogate import curve_on_grid  # noqa: E402
 
@@ -44,11 +44,8 @@ def _sets(seeds, extra=()):
 
 
 def _specimens(cache, seeds, rng, chain=(), extra=(), give_diameter=False):
-    curves = cache.simulate(t.SCENE, _sets(seeds, extra))
-    rng = np.random.default_rng(rng)
-    return [syn.make_specimen(f"s{i}", c.displacement_mm, c.force_N, rng, 15.0, diameter_sd_mm=0.2,
-                              chain=list(chain), noise_sd_N=0.01, give_diameter=give_diameter)
-            for i, c in enumerate(curves)]
+    return t.specimens_from(cache.simulate(t.SCENE, _sets(seeds, extra)), "s", chain, rng,
+                            give_diameter=give_diameter)
 
 
 def pair(cache, counts, rngs, centre_seeds=None):
@@ -83,8 +80,6 @@ def cortex(cache, n):
     stop_mm, geo, drop = lp.loop_scene(cfg.scene_path, cfg.base_overrides)
     meas = lp.prepare_measured(cfg, specs, stop_mm, geo, drop, lambda *a: None)
     grid, trigger = meas.data.grid_mm, meas.trigger_N
-    y = bin_means(meas.data.on_grid, cfg.n_bins)
-    y_fit = y[meas.fit_idx].mean(0)
     points = [(4.61e7, 3.0), (4.61e7, 1.0), (6.4e7, 1.0), (7.0e7, 1.0), (7.5e7, 1.0), (8.0e7, 1.0), (8.5e7, 1.0),
               (6.4e7, 1.48)]
     model_seeds = range(1, 13)
@@ -94,11 +89,12 @@ def cortex(cache, n):
     for kn, factor in points:
         extra = ([f"{KN}={kn:g}"] if kn != 4.61e7 else []) + ([f"{CORTEX}={factor:g}"] if factor != 1.0 else [])
         runs = cache.simulate(t.SCENE, _sets(model_seeds, extra))
-        c = bin_means(np.array([curve_on_grid(*contact_zeroed(grid, curve_on_grid(r.displacement_mm, r.force_N, grid),
-                                                              trigger), grid) for r in runs]), cfg.n_bins)
-        # the loop's scatter: specimens and packings pooled about their own means (tdem.loop.fit)
-        s2 = (((y - y.mean(0)) ** 2).sum(0) + ((c - c.mean(0)) ** 2).sum(0)) / (len(y) - 1 + len(c) - 1)
-        r = (c.mean(0) - y_fit) / np.sqrt(s2 * (1 / len(meas.fit_idx) + 1 / len(c)))
+        zeroed = np.array([curve_on_grid(*contact_zeroed(grid, curve_on_grid(r.displacement_mm, r.force_N, grid),
+                                                         trigger), grid) for r in runs])
+        # the loop's own score: its objective with these packings in the centre seeds' place (the
+        # pooled, smoothed, floored scatter of tdem.loop.fit), and their mean curve as the model
+        obj = Objective(meas.data, meas.fit_idx, meas.hold_idx, None, cfg.n_bins, zeroed)
+        r = obj.residual(zeroed.mean(0))
         print(f"| {kn:.3g} | {factor:g} | {float((r ** 2).sum()):.1f} | {''.join('+' if v > 0 else '-' for v in r)} |",
               flush=True)
 
