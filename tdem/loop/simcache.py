@@ -19,9 +19,7 @@ never serves a curve to a real run from a shared cache folder.
 from __future__ import annotations
 
 import csv
-import os
 import shutil
-import uuid
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, List, Optional, Sequence, Tuple
@@ -106,15 +104,11 @@ class SimCache:
         if self.log:
             self.log(f"  {len(specs)} simulation(s) to run, {n_asked - len(specs)} from the cache {self.folder}")
         ex = Executor(workers=self.workers, runner=self.runner, log=self.log)
-        # Each run writes into a staging folder of its own and is moved into place when it has
-        # ended. Two loops sharing a cache folder may run the same key at once; writing in place,
-        # the later one's start deleted the summary the earlier one was about to read.
-        staging = self.folder / ".staging"
-        staging.mkdir(exist_ok=True)
-        staged = {s.run_id: staging / f"{s.run_id}-{os.getpid()}-{uuid.uuid4().hex[:8]}" for s in specs}
+        # each run in a staging folder of its own, moved into place when it has ended (FolderStore)
+        staged = {s.run_id: self.store.staging_folder(s.run_id) for s in specs}
         try:
             results = ex.run([(s, staged[s.run_id]) for s in specs],
-                             on_result=lambda r: self._publish(r.spec.run_id, staged[r.spec.run_id]))
+                             on_result=lambda r: self.store.publish(r.spec.run_id, staged[r.spec.run_id]))
         finally:
             for folder in staged.values():
                 shutil.rmtree(folder, ignore_errors=True)
@@ -126,16 +120,3 @@ class SimCache:
                 raise DataError(f"simulation {r.spec.describe()} did not complete ({why}); "
                                 f"see {self.store.folder(r.spec.run_id)}")
 
-    def _publish(self, key: str, staged: Path) -> None:
-        """Move a run's staging folder to ``CACHE/<key>``, unless another process finished it first."""
-        final = self.store.folder(key)
-        for _ in range(3):
-            if not staged.exists() or self.store.get(key) is not None:
-                return
-            shutil.rmtree(final, ignore_errors=True)   # a failed or killed earlier attempt
-            try:
-                os.rename(staged, final)
-                return
-            except OSError:
-                continue   # another process published between the removal and the rename
-        raise DataError(f"cannot move the finished run {staged} to {final}; check the cache folder's permissions")

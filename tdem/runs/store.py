@@ -10,13 +10,18 @@ makes a SIGKILL during a commit safe: the row is there or not.
 
 :class:`FolderStore` (the loop's simulation cache): one folder per run key
 with the ordinary outputs of ``tdem run``; :meth:`FolderStore.get` finds a
-finished run by its key.
+finished run by its key. A run is written in a staging folder of its own and
+moved into place when it has ended (:meth:`FolderStore.publish`), so two
+processes sharing the store never remove each other's runs.
 """
 from __future__ import annotations
 
 import json
+import os
+import shutil
 import sqlite3
 import time
+import uuid
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence
 
@@ -128,6 +133,30 @@ class FolderStore:
 
     def folder(self, key: str) -> Path:
         return self.root / key
+
+    def staging_folder(self, key: str) -> Path:
+        """A fresh folder for one attempt at the run ``key``, under ``ROOT/.staging/``.
+
+        A run's start removes the summary in its folder (tdem run does); run in place, a second
+        process starting a run the first had just finished deleted the summary the first was
+        about to read."""
+        staging = self.root / ".staging"
+        staging.mkdir(parents=True, exist_ok=True)
+        return staging / f"{key}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+
+    def publish(self, key: str, staged: Path) -> None:
+        """Move a staging folder to ``ROOT/<key>``, unless another process finished that run first."""
+        final = self.folder(key)
+        for _ in range(3):
+            if not staged.exists() or self.get(key) is not None:
+                return
+            shutil.rmtree(final, ignore_errors=True)   # a failed or killed earlier attempt
+            try:
+                os.rename(staged, final)
+                return
+            except OSError:
+                continue   # another process published between the removal and the rename
+        raise DataError(f"cannot move the finished run {staged} to {final}; check the folder's permissions")
 
     def get(self, key: str) -> Optional[RunSummary]:
         """The summary of the finished run with this key, or None."""
