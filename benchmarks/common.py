@@ -99,6 +99,12 @@ def machine(threads_used=None) -> dict:
     }
 
 
+def provenance(threads_used=None) -> dict:
+    """When, how and where a result was measured: the fields every result JSON carries."""
+    return {"date_utc": now_utc(), "command": command_line(), "machine": machine(threads_used),
+            "load_average": [round(v, 2) for v in os.getloadavg()]}
+
+
 def command_line() -> str:
     return " ".join(shlex.quote(a) for a in [Path(sys.executable).name] + sys.argv)
 

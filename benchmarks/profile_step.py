@@ -124,10 +124,7 @@ def main(argv=None) -> int:
         "share_forces": forces / total,
         "share_rebuild_amortised": amortised_rebuild / total,
         "share_kick_drift": kick / total,
-        "date_utc": common.now_utc(),
-        "command": common.command_line(),
-        "machine": common.machine(common.taichi_threads()),
-        "load_average": __import__("os").getloadavg(),
+        **common.provenance(common.taichi_threads()),
     }
     for k, v in result.items():
         if k not in ("machine",):

@@ -35,7 +35,6 @@ def main(argv=None) -> int:
     if not other_file.is_file():
         raise SystemExit(f"--other {args.other}: no tdem/engine/neighbours.py there; give a tdem checkout's root")
 
-    import numpy as np
     import taichi as ti
 
     from tdem.engine import neighbours as this_nb
@@ -86,9 +85,7 @@ def main(argv=None) -> int:
               "rebuild_this_s": t_this, "rebuild_other_s": t_other,
               "median_this_s": common.median(t_this), "median_other_s": common.median(t_other),
               "median_ratio": common.median(ratios), "same_pair_sets": same,
-              "date_utc": common.now_utc(), "command": common.command_line(),
-              "machine": common.machine(common.taichi_threads()), "load_average": list(np.round(
-                  __import__("os").getloadavg(), 2))}
+              **common.provenance(common.taichi_threads())}
     print(f"{Path(args.scene).name}, {sim.n_particles} spheres, {args.threads} thread(s): rebuild "
           f"{1e3 * result['median_this_s']:.1f} ms (this) against {1e3 * result['median_other_s']:.1f} ms "
           f"(other), median ratio {result['median_ratio']:.3f}; the same pairs: {same}")

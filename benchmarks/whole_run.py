@@ -76,8 +76,7 @@ def main(argv=None) -> int:
     result = {"scene": args.scene, "sets": args.set, "other": str(other), "pairs": rows,
               "median_ratio_process_wall": common.median([r["ratio_process_wall"] for r in rows]),
               "median_ratio_stepping": common.median([r["ratio_stepping"] for r in rows]),
-              "date_utc": common.now_utc(), "command": common.command_line(), "commit": common.git_commit(),
-              "machine": common.machine(), "load_average": os.getloadavg()}
+              "commit": common.git_commit(), **common.provenance()}
     print(f"median this/other: {result['median_ratio_process_wall']:.3f} whole process, "
           f"{result['median_ratio_stepping']:.3f} stepping")
     if args.out:
