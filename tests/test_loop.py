@@ -166,6 +166,16 @@ def _assert_covers(rep, key, truth):
     assert None not in (lo, hi) and lo <= truth <= hi, (rep["parameters"][key]["value"], lo, hi)
 
 
+def _size_range(rep, name):
+    return next(c for c in rep["candidates"] if c["name"] == name)["size_range"]
+
+
+def _assert_range_covers(rep, name, truth):
+    # the sizes the data allow (a profile with the base refitted, at the null gate's threshold)
+    sr = _size_range(rep, name)
+    assert sr["range"][0] <= truth <= sr["range"][1] and not sr["includes_absent"], sr["range"]
+
+
 # --------------------------------------------------------------------------- cheap parts
 
 def test_catalogue_has_every_required_effect(capsys):
@@ -341,6 +351,7 @@ def test_planted_seating_toe(sims):
     assert rep["effect"] == "seating_toe"
     assert rep["parameters"]["d_toe_mm"]["value"] == pytest.approx(d_toe, rel=0.2)   # stated tolerance 20 %
     _assert_covers(rep, "d_toe_mm", d_toe)
+    _assert_range_covers(rep, "seating_toe", d_toe)
     _assert_error_cut(rep)
     # The toe moves first contact. On the same specimens without noise (packings, diameters),
     # the toe maps a simulated s to sqrt(2 d_toe s) below d_toe / 2, so where the clean record
@@ -362,6 +373,7 @@ def test_planted_frame_compliance(sims):
     assert rep["effect"] == "frame_compliance"
     assert rep["parameters"]["compliance_mm_per_N"]["value"] == pytest.approx(0.5, rel=0.25)
     _assert_covers(rep, "compliance_mm_per_N", 0.5)
+    _assert_range_covers(rep, "frame_compliance", 0.5)
     _assert_error_cut(rep)
 
 
@@ -388,6 +400,30 @@ def test_planted_cortex_stiffness_with_measured_diameters(sims):
     else:
         assert rep["effect"] == "cortex_stiffness" and rep["at_bound_with_effect"] == []
         _assert_error_cut(rep)
+
+
+def test_planted_cortex_stiffness_is_not_excluded_and_trades_against_the_base(sims, tmp_path):
+    # What these curves can say of a 3x stiffer cortex (the next test: they cannot name it): with
+    # the base range widened as the withheld verdict asks, nothing is added, and the report says
+    # that the cortex factor is not excluded from no effect up to past the planted 3, the base
+    # stiffness falling along it from where the base fit put it to the range's lower end. On 20
+    # specimens simulated directly the truth scores as a 1.39x base with the cortex 1.48x does
+    # (docs/loop_cases/specimen_count.py cortex), so a range this wide is the honest answer.
+    cfg = _config(sims, free="bond.normal_stiffness_per_area=4.0e7:6.4e7")
+    rep = lp.run_loop(cfg, _specimens(sims, planted="cortex_stiffness", give_diameter=True),
+                      log=lambda *a: None).report
+    assert rep["effect"] is None
+    sr = _size_range(rep, "cortex_stiffness")
+    assert sr["includes_absent"] and sr["range"][0] == 1.0 and sr["range"][1] >= 3.0, sr["range"]
+    key = "bond.normal_stiffness_per_area"
+    assert sr["trades_with"] == [key]
+    at_one, at_top = sr["others_at_ends"][key]
+    assert at_one == pytest.approx(rep["base"]["parameters"][key]["value"], rel=0.02) and at_top < 0.8 * at_one
+    text = rp.markdown(rep)
+    assert "**Not excluded either**" in text and "cortex_stiffness (bond.cortex_stiffness_factor 1 to" in text
+    # on the clean specimens the same table is an upper limit: the 3x cortex is excluded there
+    clean = _loop(sims, _specimens(sims, give_diameter=True)).report
+    assert _size_range(clean, "cortex_stiffness")["range"][1] < 3.0
 
 
 @pytest.mark.xfail(strict=True, reason="issue 15, open: on the mini scene a 3x stiffer cortex and a stiffer base "
@@ -571,6 +607,22 @@ def test_two_chain_effects_at_once_name_no_wrong_effect(sims):
     pair = {"seating_toe", "frame_compliance"}
     assert rep["effect"] in pair
     assert rep["second_effect"] is None or rep["second_effect"]["name"] in pair - {rep["effect"]}
+
+
+def test_two_chain_effects_at_once_the_second_is_not_excluded_beside_the_first(sims):
+    # What five specimens can say of the frame beside the toe (the next test: they cannot name
+    # it): the sizes of a second effect the data allow beside the toe reach past the planted
+    # 0.3 mm/N from no frame at all, the toe falling along them from the size that holds the
+    # frame's share towards the planted 1.2 mm
+    rep = _frame_and_toe_report(sims)
+    assert rep["effect"] == "seating_toe"
+    sr = rep["leftover"]["second_size_ranges"]["frame_compliance"]
+    assert sr["includes_absent"] and sr["range"][1] >= 0.3, sr["range"]
+    assert "d_toe_mm" in sr["trades_with"]
+    toe_alone, toe_with_most_frame = sr["others_at_ends"]["d_toe_mm"]
+    assert toe_alone == pytest.approx(rep["parameters"]["d_toe_mm"]["value"], rel=0.02)
+    assert toe_with_most_frame < PLANTED_TOE_MM < toe_alone
+    assert "Beside seating_toe, the sizes of a second effect the data allow" in rp.markdown(rep)
 
 
 @pytest.mark.xfail(strict=True, reason="issue 15, open: on five specimens the pair is not told apart from a "

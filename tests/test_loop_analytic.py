@@ -319,7 +319,7 @@ def test_planted_strength_scatter_leaves_no_second_effect_with_the_catalogues_le
     assert lo <= 0.3 <= hi, (lo, hi)
 
 
-def test_a_second_effect_the_held_out_specimens_do_not_prefer_is_not_added(monkeypatch):
+def test_a_second_effect_the_held_out_specimens_do_not_prefer_is_not_added():
     from tdem.loop import gate
 
     class Judge:   # the held-out test says no
@@ -334,11 +334,9 @@ def test_a_second_effect_the_held_out_specimens_do_not_prefer_is_not_added(monke
         name, params = "frame_compliance", ()
 
     cfg = lp.LoopConfig(SCENE, [], alpha=0.05)
-    gains_null = np.zeros((20, 1))                 # the null threshold is 0: a gain of 5 passes it
+    thr2 = gate.null_threshold(np.zeros(20), cfg.alpha)      # 0: a gain of 5 passes it
     leftover = {}
-    fits = iter([Fit(5.0)])
-    monkeypatch.setattr(gate, "fit_model", lambda model, obj: next(fits))
-    second = gate._second_effect(cfg, None, ("single", Fit(10.0)), ["pair"], [Cand()], gains_null,
+    second = gate._second_effect(cfg, ("single", Fit(10.0)), ["pair"], [Cand()], [Fit(5.0)], thr2,
                                  Judge(), leftover)
     assert second is None
     assert leftover["verdict"] == gate.NOT_EXPLAINED
@@ -768,3 +766,61 @@ def test_free_keys_and_levels_are_checked_against_the_scene_declaration():
         lp.parse_free("bond.normal_stifness_per_area=3e7:7e7")
     with pytest.raises(DataError, match="does not take a number"):
         lp.parse_free("simulation.backend=1:2")
+
+
+# --------------------------------------------------------------------------- the sizes the data allow
+
+def test_size_range_is_the_profile_within_the_threshold(monkeypatch):
+    # size_range on a profile known in closed form: chi2(theta) = 2 + ((theta - 2.4) / 0.5)^2 with
+    # a base parameter that falls linearly with theta; the allowed sizes are 2.4 +- 0.5 sqrt(thr),
+    # clipped to the range 1-4, found to a 16th of the 17-point grid's step
+    from tdem.loop import catalogue as cat
+    from tdem.loop import gate as gt
+    from tdem.loop.fit import Fit
+
+    base = cat.FreeParam("bond.normal_stiffness_per_area", "N/m^3", 4.0e7, 8.0e7, 4.61e7)
+    eff = cat.FreeParam("bond.cortex_stiffness_factor", "-", 1.0, 4.0, 1.0, (4.0,))
+    cand = cat.Candidate("cortex_stiffness", cat.KIND_SPECIMEN, "", "", (eff,))
+
+    class FakeModel:
+        def __init__(self):
+            self.base, self.candidates = [base], (cand,)
+
+    def base_at(theta):
+        return 7.0e7 - 1.0e7 * (theta - 1.0)
+
+    def fake_fit(model, obj, starts=None, light=False, fixed=None):
+        theta = fixed[eff.name]
+        return Fit({base.name: base_at(theta), eff.name: theta}, {}, 2.0 + ((theta - 2.4) / 0.5) ** 2, 1, None)
+
+    monkeypatch.setattr(gt, "fit_model", fake_fit)
+    best = Fit({base.name: base_at(2.4), eff.name: 2.4}, {}, 2.0, 2, None)
+    step = 3.0 / 16
+    for thr, lo, hi, absent in ((1.0, 1.9, 2.9, False), (4.0, 1.4, 3.4, False), (9.0, 1.0, 3.9, True),
+                                (16.0, 1.0, 4.0, True)):
+        sr = gt.size_range(None, FakeModel(), best, thr)
+        assert sr["range"][0] == pytest.approx(lo, abs=step / 16) and sr["range"][1] == pytest.approx(hi, abs=step / 16)
+        # every size reported allowed is allowed (the ends are refined from inside)
+        assert 2.0 + ((sr["range"][0] - 2.4) / 0.5) ** 2 - 2.0 <= thr + 1e-12
+        assert sr["includes_absent"] is absent
+        assert sr["open_above"] is (hi == 4.0) and sr["open_below"] is False
+        assert sr["others_at_ends"][base.name] == pytest.approx([base_at(sr["range"][0]), base_at(sr["range"][1])])
+        # the base moves (hi - lo) x 1e7 of its 4e7 range: a trade from a tenth of it
+        assert sr["trades_with"] == ([base.name] if (hi - lo) * 1.0e7 >= 0.1 * 4.0e7 else [])
+
+
+def test_size_ranges_agree_with_the_gate_and_cover_a_planted_size():
+    # The range includes "no effect" exactly where the gate turns the candidate down (the same
+    # chi2 difference against the same threshold), and a planted frame compliance lies in its range
+    c_true = 0.3      # mm/N
+    rep = run(specimens(chain=[(fx.FrameCompliance(), {"k_frame_N_per_mm": 1 / c_true})])).report
+    thr = rep["null_gate"]["threshold_delta_chi2"]
+    for c in rep["candidates"]:
+        sr = c["size_range"]
+        assert sr["threshold"] == thr
+        if abs(c["delta_chi2"] - thr) > 0.5:     # away from the edge, where the two fits' optimisers differ
+            assert sr["includes_absent"] is (c["delta_chi2"] <= thr), (c["name"], c["delta_chi2"], thr)
+        lo, hi = sr["range"]
+        assert lo <= c["parameters"][sr["parameter"]]["value"] <= hi
+    frame = next(c for c in rep["candidates"] if c["name"] == "frame_compliance")["size_range"]
+    assert frame["range"][0] <= c_true <= frame["range"][1] and not frame["includes_absent"], frame["range"]

@@ -8,7 +8,8 @@ Usage (from the repository root):
 For each case: what was planted, what the loop named, the fitted size with its 95 %
 basic-bootstrap interval, and (``--coverage N``) over N datasets (new packings, diameters
 and noise each time) how often the named effect was the planted one and how often its
-interval covered the planted size. ``--null N`` runs N datasets with nothing planted and
+interval covered the planted size, and how often the sizes the data allow (the candidate's
+profile at the null gate's threshold, named or not) held it. ``--null N`` runs N datasets with nothing planted and
 counts false discoveries. Prints a markdown table (docs/loop.md, "Planted cases").
 """
 from __future__ import annotations
@@ -113,7 +114,7 @@ def main():
         if a.only and not label.startswith(a.only):
             continue
         n = a.null if truth_name is None and label == "nothing" else (a.coverage if truth or a.repeat_all else 1)
-        named, covered, first, false, best_p, verdicts = 0, 0, None, [], [], {}
+        named, covered, ranged, first, false, best_p, verdicts = 0, 0, 0, None, [], [], {}
         for k in range(a.first_dataset, a.first_dataset + n):
             rep = run(dataset(k, kw), a.replicates, k)
             top = max(rep["candidates"], key=lambda c: c["delta_chi2"])
@@ -131,13 +132,17 @@ def main():
             elif not truth:
                 verdicts[rep["effect"] or "nothing"] = verdicts.get(rep["effect"] or "nothing", 0) + 1
             elif truth:
+                # the sizes the data allow (a profile at the gate's threshold), named or not
+                sr = next(c for c in rep["candidates"] if c["name"] == truth_name)["size_range"]
+                ranged += sr["range"][0] <= truth[1] <= sr["range"][1]
                 if rep["effect"] == truth_name:
                     named += 1
                     covered += rp.covers(rep["parameters"][truth[0]]["bootstrap"]["interval"], truth[1])
         if label == "nothing":
             tally = f"nothing added in {named} of {n}" + (f"; added: {', '.join(false)}" if false else "")
         elif truth:
-            tally = f"{named} of {n} named, {covered} of {named} intervals cover {truth[1]:g}"
+            tally = (f"{named} of {n} named, {covered} of {named} intervals cover {truth[1]:g}; "
+                     f"the allowed sizes cover it in {ranged} of {n}")
         elif n > 1:
             tally = "; ".join(f"{v} of {n}: {k}" for k, v in sorted(verdicts.items(), key=lambda kv: -kv[1]))
         else:

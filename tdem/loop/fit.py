@@ -229,17 +229,19 @@ def _with_unit_box_jacobian(res):
 
 
 def fit_model(model: Model, obj: Objective, starts: Optional[Sequence[Mapping[str, float]]] = None,
-              light: bool = False) -> Fit:
+              light: bool = False, fixed: Optional[Mapping[str, float]] = None) -> Fit:
     """Least-squares fit of ``model``'s parameters; ``starts`` (values) replace the default
     start grid (bootstrap refits start from the observed solution); ``light`` skips the
-    held-out score and the per-seed curves."""
-    params = model.params
+    held-out score and the per-seed curves; ``fixed`` holds parameters at given values
+    (a profile, :func:`tdem.loop.gate.size_range`): the others are fitted."""
+    fixed = dict(fixed or {})
+    params = [p for p in model.params if p.name not in fixed]
     lo = np.array([p.lower for p in params])
     hi = np.array([p.upper for p in params])
     span = np.where(hi > lo, hi - lo, 1.0)
 
     def values(u):
-        return {p.name: float(lo[i] + u[i] * span[i]) for i, p in enumerate(params)}
+        return {**fixed, **{p.name: float(lo[i] + u[i] * span[i]) for i, p in enumerate(params)}}
 
     def res(u):
         return obj.residual(model.predict(values(u)))

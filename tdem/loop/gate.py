@@ -243,6 +243,108 @@ def null_threshold(null: np.ndarray, alpha: float) -> float:
     return float(np.sort(null)[::-1][allowed]) if allowed >= 0 else math.inf
 
 
+# --------------------------------------------------------------------------- the sizes the data allow
+
+SIZE_GRID_POINTS = 17     # profile points across a candidate's range
+SIZE_BISECTIONS = 4       # refinements of each end of the allowed range (1/16 of a grid step)
+TRADE_SHARE = 0.1         # a base parameter moving this share of its range along the allowed sizes trades against the effect
+
+
+def size_range(obj: Objective, model: Model, fit: Fit, threshold: float,
+               n_grid: int = SIZE_GRID_POINTS, bisections: int = SIZE_BISECTIONS) -> dict:
+    """The sizes of a one-parameter candidate that the data do not reject, with the base refitted
+    (and a first effect, when ``model`` adds this one beside it: its last candidate is the one profiled).
+
+    A profile: the effect held at each size of its range, the base parameters fitted
+    (:func:`fit_model` with ``fixed``); a size is allowed when its chi^2 is within
+    ``threshold`` (the null gate's) of the best. At the absent size this is the gate
+    itself (the base model is rejected exactly when the candidate passes), so a candidate
+    the gate turns down still gets the sizes it cannot exclude: an upper limit where the
+    data are clean, and where a base parameter can stand in for the effect (a stiffer
+    cortex and a stiffer stalk leave the same diametral curve) a wide range, with the
+    base values that trade against it at its two ends. The gate's threshold is the largest
+    gain of any candidate on the null, larger than one parameter's own; even so, on the
+    analytic stand-in a planted frame compliance lies in its range in 24 of 30 independent
+    datasets, not 95 % (docs/loop.md, "The sizes the data allow"): the chain effects' chi^2 is
+    overconfident there as their bootstrap intervals are.
+    """
+    *first, last = model.candidates
+    (p,) = last.params
+    # the base, and a first effect beside which this one is the second (leftovers)
+    others = list(model.base) + [q for c in first for q in c.params]
+    best_theta = fit.values[p.name]
+    profile: Dict[float, Fit] = {}
+
+    def at(theta: float, start: Mapping[str, float]) -> Fit:
+        if theta not in profile:
+            profile[theta] = fit_model(model, obj, starts=[start], light=True, fixed={p.name: theta})
+        return profile[theta]
+
+    grid = np.unique(np.concatenate([np.linspace(p.lower, p.upper, n_grid), [best_theta, p.reference]]))
+    k0 = int(np.searchsorted(grid, best_theta))
+    # march outwards from the best size, each fit starting where its neighbour ended
+    for order in (range(k0, grid.size), range(k0, -1, -1)):
+        start = fit.values
+        for k in order:
+            start = at(float(grid[k]), start).values
+    best = min([fit.chi2] + [f.chi2 for f in profile.values()])
+
+    def inside(theta: float) -> bool:
+        return profile[theta].chi2 - best <= threshold
+
+    ins = [k for k, t in enumerate(grid) if inside(float(t))] or [k0]
+    ends = []
+    for k_in, k_out in ((ins[0], ins[0] - 1), (ins[-1], ins[-1] + 1)):
+        if k_out < 0 or k_out >= grid.size:
+            ends.append(float(grid[k_in]))
+            continue
+        t_in, t_out = float(grid[k_in]), float(grid[k_out])
+        for _ in range(bisections):
+            mid = 0.5 * (t_in + t_out)
+            at(mid, profile[t_in].values)
+            t_in, t_out = (mid, t_out) if inside(mid) else (t_in, mid)
+        ends.append(t_in)
+    lo, hi = ends
+    return {
+        "parameter": p.name, "unit": p.unit, "range": [lo, hi], "threshold": float(threshold),
+        "includes_absent": bool(inside(float(p.reference))),
+        # allowed up to an end of the range that is not where the effect is absent: a limit
+        # of the range searched (a design level, a cap), not of the data
+        "open_above": bool(hi >= p.upper and not p.is_absent_at(p.upper)),
+        "open_below": bool(lo <= p.lower and not p.is_absent_at(p.lower)),
+        "others_at_ends": {q.name: [_snapped(q, profile[lo].values[q.name]), _snapped(q, profile[hi].values[q.name])]
+                           for q in others},
+        # a refitted parameter that moves by a tenth of its range or more along the allowed
+        # sizes: the curves fix a combination of it and the effect
+        "trades_with": [q.name for q in others if abs(profile[hi].values[q.name] - profile[lo].values[q.name])
+                        >= TRADE_SHARE * (q.upper - q.lower)],
+        "others_at_bound": sorted({q.name for t in (lo, hi) for q in others
+                                 if q.bound_side(profile[t].values[q.name]) is not None}),
+        "profile": [[float(t), float(profile[float(t)].chi2)] for t in sorted(profile)],
+    }
+
+
+def _snapped(q: cat.FreeParam, v: float) -> float:
+    """A fitted value within round-off of a bound of its range, as that bound (0, not 1e-17)."""
+    tol = 1e-9 * (q.upper - q.lower)
+    return float(q.lower if abs(v - q.lower) <= tol else q.upper if abs(v - q.upper) <= tol else v)
+
+
+def size_range_text(sr: dict) -> str:
+    """One line of :func:`size_range`'s result, every number with its unit."""
+    unit = "" if sr["unit"] in ("", "-") else f" {sr['unit']}"
+    lo, hi = sr["range"]
+    txt = (f"{sr['parameter']} {lo:.3g}{unit}{' or less (the lower end searched)' if sr['open_below'] else ''}"
+           f" to {hi:.3g}{unit}{' or more (the upper end searched)' if sr['open_above'] else ''}")
+    txt += "; no effect: allowed" if sr["includes_absent"] else "; no effect: rejected"
+    moved = [f"{k} {a:.3g} to {b:.3g}" for k, (a, b) in sr["others_at_ends"].items() if k in sr["trades_with"]]
+    if moved:
+        txt += "; refitted along it, " + ", ".join(moved) + " (at the two ends): the curves fix a combination"
+    if sr["others_at_bound"]:
+        txt += "; " + ", ".join(sr["others_at_bound"]) + " at a bound at an end: the range may be cut short by it"
+    return txt
+
+
 # --------------------------------------------------------------------------- the gate
 
 @dataclass
@@ -327,6 +429,8 @@ class CandidateJudge:
             + ("" if fit.holdout_chi2 is None else f"  held-out chi2 {fit.holdout_chi2:.2f}")
             + ("" if cv is None else f"  cross-validated chi2 {cv:.2f} (base {self.cv_base:.2f})")
             + f"  {why}")
+        allowed = size_range(self.base.objective, model, fit, self.null.threshold)
+        log(f"  {'':<20} sizes allowed: {size_range_text(allowed)}")
         return {
             "name": c.name, "kind": c.kind, "n_params": k,
             "parameters": {q.name: {"value": fit.values[q.name], "sd": fit.sd.get(q.name),
@@ -337,7 +441,7 @@ class CandidateJudge:
             "chi2": fit.chi2, "delta_chi2": gain, "aic": aic, "delta_aic": self.base.aic - aic,
             "lr_p_value": p, "null_p_value": p_null, "holdout_chi2": fit.holdout_chi2, "cv_chi2": cv,
             "at_bound": list(fit.at_bound),
-            "significant": bool(sig), "verdict": why,
+            "significant": bool(sig), "verdict": why, "size_range": allowed,
             "adequate": adequate(fit.chi2, self.cfg.n_bins, k_base + k)}
 
 
@@ -415,26 +519,29 @@ def leftovers(cfg, bs: "BaseStage", null: NullGate, winner: Optional[cat.Candida
     p_left = _p_value(chi_w, final.chi2)
     leftover = {"chi2": final.chi2, "null_p_value": p_left, "structured": bool(p_left < cfg.alpha)}
     second = None
+    thr2 = null_threshold(gains_w.max(axis=1), cfg.alpha) if rest else math.inf
+    pair_fits = [fit_model(m2, obj) for m2 in alt]
+    # beside the winner, the sizes of each other effect the data allow: what a second effect
+    # too small to pass its gate may still be (a frame compliance beside a toe)
+    leftover["second_size_ranges"] = {c.name: size_range(obj, m2, f2, thr2)
+                                      for m2, c, f2 in zip(alt, rest, pair_fits)}
     if leftover["structured"] and rest:
-        second = _second_effect(cfg, obj, (models[winner.name], final), alt, rest, gains_w, judge, leftover)
+        second = _second_effect(cfg, (models[winner.name], final), alt, rest, pair_fits, thr2, judge, leftover)
     else:
         leftover["verdict"] = WITHIN_NULL if not leftover["structured"] else NOT_EXPLAINED
     log(f"residual after {winner.name}: null p = {p_left:.3g}; {leftover['verdict']}")
     return Leftovers(leftover, second, intervals)
 
 
-def _second_effect(cfg, obj: Objective, single: Tuple[Model, Fit], alt: Sequence[Model],
-                   rest: Sequence[cat.Candidate], gains_w: np.ndarray, judge: CandidateJudge,
+def _second_effect(cfg, single: Tuple[Model, Fit], alt: Sequence[Model], rest: Sequence[cat.Candidate],
+                   pair_fits: Sequence[Fit], thr2: float, judge: CandidateJudge,
                    leftover: dict) -> Optional[dict]:
-    """The best second effect beside the winner, if it passes the tests the winner passed:
-    the winner's null gate, AIC, and the held-out specimens (cross-validated where the first
-    was). ``leftover`` gets the try and the verdict."""
+    """The best second effect beside the winner (``alt``: the pair models, ``pair_fits``
+    their fits), if it passes the tests the winner passed: the winner's null gate (``thr2``,
+    the best second gain on replicates of the winner's fit), AIC, and the held-out specimens
+    (cross-validated where the first was). ``leftover`` gets the try and the verdict."""
     model, final = single
-    thr2 = null_threshold(gains_w.max(axis=1), cfg.alpha)
-    tries = []
-    for m2, c in zip(alt, rest):
-        f2 = fit_model(m2, obj)
-        tries.append((final.chi2 - f2.chi2, c, f2, m2))
+    tries = [(final.chi2 - f2.chi2, c, f2, m2) for m2, c, f2 in zip(alt, rest, pair_fits)]
     g2, c2, f2, m2 = max(tries, key=lambda t: t[0])
     leftover.update({"second_threshold": thr2, "best_second": c2.name, "best_second_gain": g2})
     leftover["verdict"] = NOT_EXPLAINED

@@ -13,6 +13,12 @@ Steps (docs/loop.md has the full description):
    is fitted together with the base parameters and scored.
 4. **Add.** The best candidate that improves significantly is added and
    reported; if none does, nothing is added.
+5. **What is not excluded.** Every candidate, added or not, and every second
+   effect beside the one added, gets the sizes the data allow: its profile
+   with the base refitted, within the null gate's threshold
+   (:func:`tdem.loop.gate.size_range`). Where "no effect" is allowed the upper
+   end is what the curves exclude; where a base parameter moves along the
+   range the curves fix only a combination of the two.
 
 Statistics. The curve is compared on ``n_bins`` displacement bins (bin means
 of force). For bin b the residual of the fitting set's mean curve is

@@ -210,7 +210,8 @@ def _md_result(rep: dict) -> List[str]:
         return ["## Result: no effect added", "",
                 "No candidate improved the fit by more than the null allows (the improvement must beat "
                 "the best improvement any candidate finds on replicates of the fitted base model, with "
-                "lower AIC and lower cross-validated (or held-out) chi2), so the model stays as fitted.", ""]
+                "lower AIC and lower cross-validated (or held-out) chi2), so the model stays as fitted.", "",
+                *_md_not_excluded(rep)]
     L = [f"## Result: add **{rep['effect']}**", "",
          f"Residual signature it explains: {rep['effect_signature']}.", "",
          *([f"**The same signature can come from** {rep['effect_look_alikes']}.", ""]
@@ -227,6 +228,25 @@ def _md_result(rep: dict) -> List[str]:
               + ", ".join(rep["comparable_candidates"]) + "."]
     return L + ["", "Base parameters refitted with it: "
                 + ", ".join(f"{k} = {v:.4g}" for k, v in rep["refit_base_parameters"].items()), ""]
+
+
+def _md_not_excluded(rep: dict) -> List[str]:
+    """The candidates that these curves allow at sizes a base parameter stands in for."""
+    rows = [c for c in rep.get("candidates", ()) if (c.get("size_range") or {}).get("includes_absent")
+            and c["size_range"]["trades_with"]]
+    if not rows:
+        return []
+    items = []
+    for c in rows:
+        sr = c["size_range"]
+        unit = "" if sr["unit"] in ("", "-") else f" {sr['unit']}"
+        lo, hi = sr["range"]
+        items.append(f"{c['name']} ({sr['parameter']} {lo:.3g}{unit} to {hi:.3g}{unit}"
+                     f"{' or more' if sr['open_above'] else ''}, against {', '.join(sr['trades_with'])})")
+    return ["**Not excluded either**: with the base refitted these sizes fit within the gate's threshold too, "
+            "the base parameter in brackets moving along them: " + "; ".join(items) + ". These curves fix only "
+            "a combination of each with that base parameter; telling them apart needs a test that loads the "
+            "specimen differently (table \"Sizes the data allow\").", ""]
 
 
 def interval_text(iv) -> str:
@@ -292,12 +312,34 @@ def _md_leftover(rep: dict) -> List[str]:
         L += [f"Second effect: **{se['name']}** ("
               + ", ".join(f"{k} = {v['value']:.4g} {v['unit']}" for k, v in se["parameters"].items())
               + "); not written into improved_scene.toml (one effect per loop: add it and run again).", ""]
+    L += _md_second_size_ranges(rep)
     if rep.get("at_bound"):
         L += ["**Base fit stuck**: " + ", ".join(rep["at_bound"]) + " at a bound of its range"
               + (f"; with {rep['effect']} it comes inside (the effect explains what pinned it)."
                  if rep["effect"] else "; widen the range (--free KEY=LO:HI) and run again before "
                  "reading any effect."), ""]
     return L
+
+
+def _md_second_size_ranges(rep: dict) -> List[str]:
+    """Beside the effect added, the sizes of each other candidate that the data allow."""
+    ranges = (rep.get("leftover") or {}).get("second_size_ranges")
+    if not ranges:
+        return []
+    thr = next(iter(ranges.values()))["threshold"]
+    L = [f"Beside {rep['effect']}, the sizes of a second effect the data allow (profile with the base and "
+         f"{rep['effect']} refitted, within the second gate's threshold {thr:.4g}): an effect too small to pass "
+         "its gate may still be as large as the upper end.", "",
+         "| second effect | allowed sizes | unit | no second effect | refitted along it (at the two ends) |",
+         "| --- | --- | --- | --- | --- |"]
+    for name, sr in ranges.items():
+        lo, hi = sr["range"]
+        moved = ", ".join(f"{k} {sr['others_at_ends'][k][0]:.4g} to {sr['others_at_ends'][k][1]:.4g}"
+                          for k in sr["trades_with"]) or "-"
+        L.append(f"| {name} | {lo:.4g}{' or less' if sr['open_below'] else ''} to "
+                 f"{hi:.4g}{' or more' if sr['open_above'] else ''} | {sr['unit']} "
+                 f"| {'allowed' if sr['includes_absent'] else 'rejected'} | {moved} |")
+    return L + [""]
 
 
 def _md_null_gate(rep: dict) -> List[str]:
@@ -353,7 +395,32 @@ def _md_candidates(rep: dict) -> List[str]:
                  f"| {c['delta_aic']:+.2f} | {_f(c.get('null_p_value'), '.2g')} | {_f(c['holdout_chi2'], '.2f')} "
                  f"| {_f(c.get('cv_chi2'), '.2f')} | {ps} | {c['verdict']} |")
     return L + ["", f"Significance level {rep['alpha']} on the null of the best improvement over "
-                f"{len(rep['candidates'])} candidates (no further correction needed).", ""]
+                f"{len(rep['candidates'])} candidates (no further correction needed).", ""] + _md_size_ranges(rep)
+
+
+def _md_size_ranges(rep: dict) -> List[str]:
+    """Per candidate, the sizes the data do not reject (tdem.loop.gate.size_range)."""
+    rows = [c for c in sorted(rep["candidates"], key=lambda c: c["aic"]) if c.get("size_range")]
+    if not rows:
+        return []
+    base_keys = list(rows[0]["size_range"]["others_at_ends"])
+    L = ["## Sizes the data allow", "",
+         "Each candidate held at each size of its range with the base parameters refitted: the sizes whose "
+         f"chi2 lies within the null gate's threshold ({rows[0]['size_range']['threshold']:.4g}) of the best. "
+         "Where \"no effect\" is allowed the upper end is what these curves exclude. Where a base parameter "
+         "moves along the range, the curves do not tell that effect from the base parameter: they fix a "
+         "combination of the two, and a test that loads the specimen differently is needed to separate them.", "",
+         "| effect | allowed sizes | unit | no effect | " + " | ".join(f"{k} at the two ends" for k in base_keys) + " |",
+         "| --- | --- | --- | --- | " + " | ".join("---" for _ in base_keys) + " |"]
+    for c in rows:
+        sr = c["size_range"]
+        lo, hi = sr["range"]
+        ends = " | ".join(f"{a:.4g} to {b:.4g}" + (" (at a bound)" if k in sr["others_at_bound"] else "")
+                          for k, (a, b) in sr["others_at_ends"].items())
+        L.append(f"| {c['name']} | {lo:.4g}{' or less (the lower end searched)' if sr['open_below'] else ''} to "
+                 f"{hi:.4g}{' or more (the upper end searched)' if sr['open_above'] else ''} "
+                 f"| {sr['unit']} | {'allowed' if sr['includes_absent'] else 'rejected'} | {ends} |")
+    return L + [""]
 
 
 def _md_errors(rep: dict) -> List[str]:
