@@ -251,7 +251,7 @@ TRADE_SHARE = 0.1         # a base parameter moving this share of its range alon
 
 
 def size_range(obj: Objective, model: Model, fit: Fit, threshold: float,
-               n_grid: int = SIZE_GRID_POINTS, bisections: int = SIZE_BISECTIONS) -> dict:
+               n_grid: int = SIZE_GRID_POINTS, bisections: int = SIZE_BISECTIONS) -> Optional[dict]:
     """The sizes of a one-parameter candidate that the data do not reject, with the base refitted
     (and a first effect, when ``model`` adds this one beside it: its last candidate is the one profiled).
 
@@ -269,6 +269,8 @@ def size_range(obj: Objective, model: Model, fit: Fit, threshold: float,
     overconfident there as their bootstrap intervals are.
     """
     *first, last = model.candidates
+    if len(last.params) != 1:
+        return None         # a profile of one size; every catalogue effect has one parameter
     (p,) = last.params
     # the base, and a first effect beside which this one is the second (leftovers)
     others = list(model.base) + [q for c in first for q in c.params]
@@ -430,7 +432,8 @@ class CandidateJudge:
             + ("" if cv is None else f"  cross-validated chi2 {cv:.2f} (base {self.cv_base:.2f})")
             + f"  {why}")
         allowed = size_range(self.base.objective, model, fit, self.null.threshold)
-        log(f"  {'':<20} sizes allowed: {size_range_text(allowed)}")
+        if allowed is not None:
+            log(f"  {'':<20} sizes allowed: {size_range_text(allowed)}")
         return {
             "name": c.name, "kind": c.kind, "n_params": k,
             "parameters": {q.name: {"value": fit.values[q.name], "sd": fit.sd.get(q.name),
@@ -523,8 +526,8 @@ def leftovers(cfg, bs: "BaseStage", null: NullGate, winner: Optional[cat.Candida
     pair_fits = [fit_model(m2, obj) for m2 in alt]
     # beside the winner, the sizes of each other effect the data allow: what a second effect
     # too small to pass its gate may still be (a frame compliance beside a toe)
-    leftover["second_size_ranges"] = {c.name: size_range(obj, m2, f2, thr2)
-                                      for m2, c, f2 in zip(alt, rest, pair_fits)}
+    ranges = {c.name: size_range(obj, m2, f2, thr2) for m2, c, f2 in zip(alt, rest, pair_fits)}
+    leftover["second_size_ranges"] = {k: v for k, v in ranges.items() if v is not None}
     if leftover["structured"] and rest:
         second = _second_effect(cfg, (models[winner.name], final), alt, rest, pair_fits, thr2, judge, leftover)
     else:
