@@ -14,6 +14,7 @@ changes it); the scene file is read only for its geometry and stroke.
 from __future__ import annotations
 
 import json
+import math
 import re
 import tempfile
 from pathlib import Path
@@ -824,3 +825,42 @@ def test_size_ranges_agree_with_the_gate_and_cover_a_planted_size():
         assert lo <= c["parameters"][sr["parameter"]]["value"] <= hi
     frame = next(c for c in rep["candidates"] if c["name"] == "frame_compliance")["size_range"]
     assert frame["range"][0] <= c_true <= frame["range"][1] and not frame["includes_absent"], frame["range"]
+
+
+# --------------------------------------------------------------------------- the base design
+
+def test_a_wide_base_range_gets_interior_levels_that_the_surrogate_follows(monkeypatch):
+    from tdem.loop import free as fr
+    from tdem.loop.surrogate import curve_on_grid
+
+    # the rule: no two neighbouring design values more than MAX_LEVEL_RATIO apart, evenly in ratio
+    assert fr.interior_levels([4.0e7, 4.61e7, 5.2e7]) == []
+    assert fr.interior_levels([4.61e7, 6.4e7]) == pytest.approx([(4.61e7 * 6.4e7) ** 0.5])
+    assert fr.interior_levels([4.61e7, 8.0e7]) == pytest.approx([4.61e7 * (8.0e7 / 4.61e7) ** 0.5])
+    assert fr.interior_levels([2.0e7, 4.61e7]) == pytest.approx([2.0e7 * 2.305 ** (1 / 3), 2.0e7 * 2.305 ** (2 / 3)])
+    assert fr.interior_levels([0.0, 0.5]) == []           # only for positive values
+
+    # the stand-in's curve against the base stiffness is far from linear near its rupture; the
+    # surrogate's mean curve at an interior stiffness against the stand-in's own mean over the
+    # same seeds there (every seed at every level: only the interpolation differs)
+    key, k_mid = "bond.normal_stiffness_per_area", 6.6e7
+    seeds = (1, 2, 3, 4, 5, 6)
+    stop_mm, geo, _ = lp.loop_scene(SCENE, (STOP,))
+    grid = np.linspace(0.0, 5.0, 501)
+
+    def surrogate_error():
+        cfg = config(free=f"{key}=4.0e7:9.0e7", seeds=seeds, level_seeds=len(seeds))
+        des = lp.simulate_design(cfg, geo, grid, 3.0, 1.7, lambda *a: None)
+        truth = np.mean([curve_on_grid(*analytic_curve([STOP, f"simulation.seed={s}", f"{key}={k_mid}"]), grid)
+                         for s in seeds], axis=0)
+        return des.base[0].levels, float(np.sqrt(np.mean((des.surrogate.predict({key: k_mid}) - truth) ** 2)))
+
+    levels, err = surrogate_error()
+    monkeypatch.setattr(fr, "MAX_LEVEL_RATIO", math.inf)
+    levels_ends, err_ends = surrogate_error()
+    assert levels_ends == (4.0e7, 9.0e7)
+    ratio = 9.0e7 / 4.61e7     # 1.95: three steps of at most 1.35
+    assert levels == pytest.approx((4.0e7, 4.61e7 * ratio ** (1 / 3), 4.61e7 * ratio ** (2 / 3), 9.0e7))
+    # the interval about 6.6e7 is 3x narrower (5.78e7-7.22e7 against 4.61e7-9.0e7); at a moving
+    # drop the error falls about as the interval (0.034 against 0.075 N rms, 2026-12-23)
+    assert err < 0.6 * err_ends, (err, err_ends)

@@ -68,8 +68,28 @@ def resolve_free(scene_path, free: Sequence[cat.FreeParam], base_overrides=()) -
         elif ref is None or not lo <= ref <= hi:
             ref, moved = 0.5 * (lo + hi), True
         levels = tuple(v for v in (lo, hi) if v != ref)
+        levels = tuple(sorted(set(levels) | set(interior_levels(sorted({lo, ref, hi})))))
         unit = raw.split(None, 1)[1] if isinstance(raw, str) and len(raw.split()) > 1 else "scene unit"
         out.append(cat.FreeParam(p.name, unit, lo, hi, ref, levels, CENTRE_MOVED if moved else "base parameter"))
+    return out
+
+
+# Largest ratio between neighbouring design values of a positive base parameter. The surrogate
+# interpolates linearly between them, and a force curve is far from linear in a stiffness near
+# its rupture (the drop moves): with levels at 4.61e7 and 8.0e7 N/m^3 the mini stalk's base
+# alone at 6.4e7 scored chi2 135 on 20 specimens, with a level at 6.4e7 57, simulated 53
+# (docs/loop.md). The ranges the tests use (4.0e7-5.2e7 about 4.61e7: ratios 1.15, 1.13) get none.
+MAX_LEVEL_RATIO = 1.35
+
+
+def interior_levels(points: Sequence[float]) -> List[float]:
+    """Design values to add between sorted ``points`` (bounds and reference) of a positive
+    parameter, evenly in ratio, so that no two neighbours differ by more than MAX_LEVEL_RATIO."""
+    out: List[float] = []
+    for a, b in zip(points[:-1], points[1:]):
+        if a > 0 and b / a > MAX_LEVEL_RATIO:
+            n = math.ceil(math.log(b / a) / math.log(MAX_LEVEL_RATIO) - 1e-9)
+            out += [float(a * (b / a) ** (k / n)) for k in range(1, n)]
     return out
 
 
