@@ -143,6 +143,10 @@ def test_no_effect_writes_a_complete_report(tmp_path):
     assert doc["effect"] is None and doc["leftover"]["verdict"]
     text = (tmp_path / "report.md").read_text()
     assert "no effect added" in text and "Null gate" in text and "trigger force" in text
+    # every candidate's allowed sizes, in the JSON and as a table row each
+    assert all(c["size_range"]["includes_absent"] for c in doc["candidates"])
+    table = text.split("## Sizes the data allow", 1)[1]
+    assert all(f"| {c['name']} |" in table for c in doc["candidates"])
 
 
 # --------------------------------------------------------------------------- one zero
