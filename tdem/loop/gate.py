@@ -332,12 +332,18 @@ def _snapped(q: cat.FreeParam, v: float) -> float:
     return float(q.lower if abs(v - q.lower) <= tol else q.upper if abs(v - q.upper) <= tol else v)
 
 
+def size_range_span(sr: dict, spec: str = ".3g", with_unit: bool = True) -> str:
+    """'LO to HI' of :func:`size_range`'s result, an end at the range searched said so; the
+    unit after each number unless a table column holds it."""
+    unit = "" if not with_unit or sr["unit"] in ("", "-") else f" {sr['unit']}"
+    lo, hi = sr["range"]
+    return (f"{lo:{spec}}{unit}{' or less (the lower end searched)' if sr['open_below'] else ''}"
+            f" to {hi:{spec}}{unit}{' or more (the upper end searched)' if sr['open_above'] else ''}")
+
+
 def size_range_text(sr: dict) -> str:
     """One line of :func:`size_range`'s result, every number with its unit."""
-    unit = "" if sr["unit"] in ("", "-") else f" {sr['unit']}"
-    lo, hi = sr["range"]
-    txt = (f"{sr['parameter']} {lo:.3g}{unit}{' or less (the lower end searched)' if sr['open_below'] else ''}"
-           f" to {hi:.3g}{unit}{' or more (the upper end searched)' if sr['open_above'] else ''}")
+    txt = f"{sr['parameter']} {size_range_span(sr)}"
     txt += "; no effect: allowed" if sr["includes_absent"] else "; no effect: rejected"
     moved = [f"{k} {a:.3g} to {b:.3g}" for k, (a, b) in sr["others_at_ends"].items() if k in sr["trades_with"]]
     if moved:

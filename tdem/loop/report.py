@@ -18,6 +18,7 @@ from typing import List, Mapping, Sequence
 
 from tdem import io as tio
 from tdem.errors import DataError
+from tdem.loop.gate import size_range_span
 from tdem.measure.curve import TRIGGER_FRACTION
 
 
@@ -236,13 +237,8 @@ def _md_not_excluded(rep: dict) -> List[str]:
             and c["size_range"]["trades_with"]]
     if not rows:
         return []
-    items = []
-    for c in rows:
-        sr = c["size_range"]
-        unit = "" if sr["unit"] in ("", "-") else f" {sr['unit']}"
-        lo, hi = sr["range"]
-        items.append(f"{c['name']} ({sr['parameter']} {lo:.3g}{unit} to {hi:.3g}{unit}"
-                     f"{' or more' if sr['open_above'] else ''}, against {', '.join(sr['trades_with'])})")
+    items = [f"{c['name']} ({c['size_range']['parameter']} {size_range_span(c['size_range'])}, "
+             f"against {', '.join(c['size_range']['trades_with'])})" for c in rows]
     return ["**Not excluded either**: with the base refitted these sizes fit within the gate's threshold too, "
             "the base parameter in brackets moving along them: " + "; ".join(items) + ". These curves fix only "
             "a combination of each with that base parameter; telling them apart needs a test that loads the "
@@ -333,11 +329,9 @@ def _md_second_size_ranges(rep: dict) -> List[str]:
          "| second effect | allowed sizes | unit | no second effect | refitted along it (at the two ends) |",
          "| --- | --- | --- | --- | --- |"]
     for name, sr in ranges.items():
-        lo, hi = sr["range"]
         moved = ", ".join(f"{k} {sr['others_at_ends'][k][0]:.4g} to {sr['others_at_ends'][k][1]:.4g}"
                           for k in sr["trades_with"]) or "-"
-        L.append(f"| {name} | {lo:.4g}{' or less' if sr['open_below'] else ''} to "
-                 f"{hi:.4g}{' or more' if sr['open_above'] else ''} | {sr['unit']} "
+        L.append(f"| {name} | {size_range_span(sr, '.4g', with_unit=False)} | {sr['unit']} "
                  f"| {'allowed' if sr['includes_absent'] else 'rejected'} | {moved} |")
     return L + [""]
 
@@ -414,11 +408,9 @@ def _md_size_ranges(rep: dict) -> List[str]:
          "| --- | --- | --- | --- | " + " | ".join("---" for _ in base_keys) + " |"]
     for c in rows:
         sr = c["size_range"]
-        lo, hi = sr["range"]
         ends = " | ".join(f"{a:.4g} to {b:.4g}" + (" (at a bound)" if k in sr["others_at_bound"] else "")
                           for k, (a, b) in sr["others_at_ends"].items())
-        L.append(f"| {c['name']} | {lo:.4g}{' or less (the lower end searched)' if sr['open_below'] else ''} to "
-                 f"{hi:.4g}{' or more (the upper end searched)' if sr['open_above'] else ''} "
+        L.append(f"| {c['name']} | {size_range_span(sr, '.4g', with_unit=False)} "
                  f"| {sr['unit']} | {'allowed' if sr['includes_absent'] else 'rejected'} | {ends} |")
     return L + [""]
 
