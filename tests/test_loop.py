@@ -142,6 +142,18 @@ def _loop(cache_dir, specimens):
     return lp.run_loop(_config(cache_dir), specimens, log=lambda *a: None)
 
 
+_REPORTS = {}   # loops that several tests read, run once per session (pytest-xdist: one worker a file)
+
+
+def _widened_cortex_report(sims):
+    # the cortex x 3 with measured diameters and the base range widened as the withheld verdict asks
+    if ("widened_cortex", sims) not in _REPORTS:
+        cfg = _config(sims, free="bond.normal_stiffness_per_area=4.0e7:6.4e7")
+        _REPORTS["widened_cortex", sims] = lp.run_loop(
+            cfg, _specimens(sims, planted="cortex_stiffness", give_diameter=True), log=lambda *a: None).report
+    return _REPORTS["widened_cortex", sims]
+
+
 def _assert_error_cut(rep):
     before, after = rep["error_before"], rep["error_after"]
     assert after["fit"]["curve_nrmse"] < before["fit"]["curve_nrmse"]
@@ -402,16 +414,14 @@ def test_planted_cortex_stiffness_with_measured_diameters(sims):
         _assert_error_cut(rep)
 
 
-def test_planted_cortex_stiffness_is_not_excluded_and_trades_against_the_base(sims, tmp_path):
+def test_planted_cortex_stiffness_is_not_excluded_and_trades_against_the_base(sims):
     # What these curves can say of a 3x stiffer cortex (the next test: they cannot name it): with
     # the base range widened as the withheld verdict asks, nothing is added, and the report says
     # that the cortex factor is not excluded from no effect up to past the planted 3, the base
     # stiffness falling along it from where the base fit put it to the range's lower end. On 20
     # specimens simulated directly the truth scores as a 1.39x base with the cortex 1.48x does
     # (docs/loop_cases/specimen_count.py cortex), so a range this wide is the honest answer.
-    cfg = _config(sims, free="bond.normal_stiffness_per_area=4.0e7:6.4e7")
-    rep = lp.run_loop(cfg, _specimens(sims, planted="cortex_stiffness", give_diameter=True),
-                      log=lambda *a: None).report
+    rep = _widened_cortex_report(sims)
     assert rep["effect"] is None
     sr = _size_range(rep, "cortex_stiffness")
     assert sr["includes_absent"] and sr["range"][0] == 1.0 and sr["range"][1] >= 3.0, sr["range"]
@@ -434,10 +444,7 @@ def test_planted_cortex_stiffness_is_not_excluded_and_trades_against_the_base(si
                    "base 1.39x stiffer with the cortex 1.48x 9.0: the curves fix a combination, not the factor "
                    "(docs/loop_cases/specimen_count.py cortex; docs/loop.md)")
 def test_planted_cortex_stiffness_is_named_once_the_base_range_is_widened(sims):
-    cfg = _config(sims, free="bond.normal_stiffness_per_area=4.0e7:6.4e7")
-    rep = lp.run_loop(cfg, _specimens(sims, planted="cortex_stiffness", give_diameter=True),
-                      log=lambda *a: None).report
-    assert rep["effect"] == "cortex_stiffness"
+    assert _widened_cortex_report(sims)["effect"] == "cortex_stiffness"
 
 
 @pytest.mark.xfail(strict=True, reason="issue 15, open: since 2026-12-22 not named on this draw (the test above). Before, "
@@ -597,8 +604,11 @@ def test_uncatalogued_load_cell_gain_is_not_given_a_catalogue_name(sims):
 
 
 def _frame_and_toe_report(sims):
-    chain = [(fx.SeatingToe(), {"d_toe_mm": PLANTED_TOE_MM}), (fx.FrameCompliance(), {"k_frame_N_per_mm": 1 / 0.3})]
-    return _loop(sims, _specimens(sims, chain=chain)).report
+    # one loop for the three tests that read it (the report is only read)
+    if ("frame_and_toe", sims) not in _REPORTS:
+        chain = [(fx.SeatingToe(), {"d_toe_mm": PLANTED_TOE_MM}), (fx.FrameCompliance(), {"k_frame_N_per_mm": 1 / 0.3})]
+        _REPORTS["frame_and_toe", sims] = _loop(sims, _specimens(sims, chain=chain)).report
+    return _REPORTS["frame_and_toe", sims]
 
 
 def test_two_chain_effects_at_once_name_no_wrong_effect(sims):

@@ -287,9 +287,18 @@ def test_null_threshold_is_the_exact_monte_carlo_test(n_rep, alpha):
 
 # --------------------------------------------------------------------------- planted effects
 
+_FRAME_REPORTS = {}   # the planted frame's loop, read by two tests (pytest-xdist: one worker a file)
+
+
+def _frame_report(c_true):
+    if c_true not in _FRAME_REPORTS:
+        _FRAME_REPORTS[c_true] = run(specimens(chain=[(fx.FrameCompliance(), {"k_frame_N_per_mm": 1 / c_true})])).report
+    return _FRAME_REPORTS[c_true]
+
+
 def test_planted_frame_compliance_is_named_and_covered():
     c_true = 0.3      # mm/N
-    rep = run(specimens(chain=[(fx.FrameCompliance(), {"k_frame_N_per_mm": 1 / c_true})])).report
+    rep = _frame_report(c_true)
     assert rep["effect"] == "frame_compliance"
     p = rep["parameters"]["compliance_mm_per_N"]
     lo, hi = p["bootstrap"]["interval"]
@@ -818,7 +827,7 @@ def test_size_ranges_agree_with_the_gate_and_cover_a_planted_size():
     # The range includes "no effect" exactly where the gate turns the candidate down (the same
     # chi2 difference against the same threshold), and a planted frame compliance lies in its range
     c_true = 0.3      # mm/N
-    rep = run(specimens(chain=[(fx.FrameCompliance(), {"k_frame_N_per_mm": 1 / c_true})])).report
+    rep = _frame_report(c_true)
     thr = rep["null_gate"]["threshold_delta_chi2"]
     for c in rep["candidates"]:
         sr = c["size_range"]
