@@ -20,6 +20,7 @@ from tdem.loop import catalogue as cat
 from tdem.loop.curves import CurveSet, bin_means, recorded, zeroed_coarse
 from tdem.loop.effects import apply_chain
 from tdem.loop.surrogate import CurveSurrogate, curve_on_grid
+from tdem.measure.curve import BIN_COUNT
 
 AIC_TIE = 2.0   # AIC units within which candidates count as equally supported
 
@@ -57,23 +58,8 @@ class Model:
                 spec.update({p.name: values[p.name] for p in c.params})
         return spec
 
-    def _mapped(self, f: np.ndarray, chain) -> Tuple[np.ndarray, np.ndarray]:
-        grid = self.surrogate.grid_mm
-        if not chain and self.trigger_N is None:
-            return grid, f
-        d, f2 = recorded(*apply_chain(*refined_start(grid, f), chain)) if chain else (grid, f)
-        if self.trigger_N is not None:
-            d, f2 = zeroed_coarse(d, f2, self.trigger_N)
-        keep = d <= grid[-1] + 1e-9
-        return d[keep], f2[keep]
-
-    def predict_samples(self, values: Mapping[str, float]) -> Tuple[np.ndarray, np.ndarray]:
-        """The mean model curve as (displacement mm, force N) samples within the grid's range:
-        the grid, or with a measuring-chain candidate the grid samples mapped through the chain."""
-        return self._mapped(self.surrogate.predict(self._specimen_values(values)), self._chain(values))
-
     def predict_runs(self, values: Mapping[str, float]) -> List[Tuple[np.ndarray, np.ndarray]]:
-        """One model curve per packing seed, as samples (see :meth:`predict_samples`).
+        """One model curve per packing seed, as samples (:func:`mapped_row`).
 
         The model's scalars (rupture force and deformation, ...) are the
         means of these curves' scalars, as the measured ones are the means
@@ -83,20 +69,143 @@ class Model:
         them back onto the grid would cut a peak between two grid points.
         """
         chain = self._chain(values)
-        return [self._mapped(f, chain) for f in self.surrogate.predict_runs(self._specimen_values(values))]
+        grid = self.surrogate.grid_mm
+        return [mapped_row(grid, f, chain, self.trigger_N)
+                for f in self.surrogate.predict_runs(self._specimen_values(values))]
 
     def predict(self, values: Mapping[str, float]) -> np.ndarray:
-        """Force of the mean model curve on the grid (what the fit compares)."""
-        d, f = self.predict_samples(values)
-        if d is self.surrogate.grid_mm:
-            return f
-        # samples in increasing displacement (grid, recorded chain, zeroed): interpolate
-        # directly, as curve_on_grid would, without its sort (this runs for every residual)
-        if d.size and d[0] > 0:
-            d, f = np.concatenate([[0.0], d]), np.concatenate([[0.0], f])
-        if d.size < 2 or np.any(np.diff(d) < 0):
-            return curve_on_grid(d, f, self.surrogate.grid_mm)
-        return np.interp(self.surrogate.grid_mm, d, f, left=np.nan, right=np.nan)
+        """Force of the mean model curve on the grid (what the fit compares): the mean over the
+        packing seeds of each seed's curve mapped through the chain and zeroed at the trigger,
+        as the data's mean is the mean of specimens each recorded through the chain and zeroed.
+
+        Not the chain applied to the seeds' mean curve: a frame compliance c moves each seed's
+        rupture drop by c times its own peak force, so the mean of the mapped curves smears the
+        drops differently from the map of the mean. On the analytic stand-in, with the chain
+        applied to the mean, a planted 0.3 mm/N was fitted high (0.474 and 0.425 mm/N on two
+        datasets, 0.421 and 0.400 with this) and the sizes the data allow missed it
+        (docs/loop.md, "Coverage of the intervals").
+        """
+        spec = self._specimen_values(values)
+        chain = self._chain(values)
+        if not chain and self.trigger_N is None:
+            return self.surrogate.predict(spec)
+        return mapped_mean(self.surrogate.grid_mm, self.surrogate.predict_runs(spec), chain, self.trigger_N)
+
+
+def _on_grid(d: np.ndarray, f: np.ndarray, grid: np.ndarray) -> np.ndarray:
+    """Samples in increasing displacement (grid, recorded chain, zeroed) on the grid, NaN
+    outside them: np.interp directly, as curve_on_grid would without its sort (this runs for
+    every seed of every residual)."""
+    if d.size and d[0] > 0:
+        d, f = np.concatenate([[0.0], d]), np.concatenate([[0.0], f])
+    if d.size < 2 or np.any(np.diff(d) < 0):
+        return curve_on_grid(d, f, grid)
+    return np.interp(grid, d, f, left=np.nan, right=np.nan)
+
+
+def mapped_mean(grid: np.ndarray, runs: np.ndarray, chain, trigger_N: Optional[float]) -> np.ndarray:
+    """The mean over the rows of ``runs`` (n_seeds, n_grid: forces on ``grid``) of each row
+    mapped through ``chain``, recorded, zeroed at ``trigger_N`` (None: not zeroed) and put back
+    on the grid, NaN where a row does not reach: :func:`mapped_row` (all its samples) and
+    :func:`_on_grid` for every row at once (a fit calls this for every residual).
+
+    The refinement is a matrix and the chain's effects act elementwise. A sample that the
+    recording drops (behind the running maximum of displacement) becomes a copy of the last
+    one kept, a segment of zero length, so the rows keep one length. The trigger crossing is
+    read off the raw forces where that is what the trigger rule's isotonic fit gives: the
+    forces rise up to the first at or above the trigger, and none after it up to the peak is
+    lower (no later pooling can then reach back). Rows where that fails, or that cross at the
+    first sample or never, take :func:`mapped_row` itself. Rows are interpolated in one call,
+    each shifted along the displacement axis clear of the others.
+
+    The samples past the grid's end are kept for the interpolation: cut there, the last grid
+    points of a stretched curve were NaN, its last bin's mean was taken over fewer points than
+    the data's, and which points dropped out jumped with the chain's size.
+    """
+    runs = np.atleast_2d(np.asarray(runs, float))
+    n_rows, n_grid = runs.shape
+    if chain:
+        d0, refine = refine_matrix(grid)
+        k = refine.shape[1]                              # the refined start; the rest as it is
+        d, f = apply_chain(d0, np.concatenate([runs[:, :k] @ refine.T, runs[:, k:]], axis=1), chain)
+    else:
+        d, f = grid, runs
+    n_cols = f.shape[1]
+    flat = np.arange(n_rows)[:, None] * n_cols           # each row's offset in the flattened arrays
+    scalar = np.zeros(n_rows, bool)
+    if d.ndim == 1:                                      # moved by displacement alone
+        scalar[:] = bool(np.any(np.diff(d) < 0))         # (every catalogue effect keeps the order)
+        d = np.broadcast_to(d, f.shape)
+    elif chain:
+        behind = d < np.maximum.accumulate(d, axis=1) - 1e-12
+        if behind.any():
+            last = np.maximum.accumulate(np.where(behind, 0, np.arange(n_cols)), axis=1) + flat
+            d, f = d.ravel()[last], f.ravel()[last]
+    cols = np.arange(n_cols)
+    if trigger_N is None:
+        scalar |= d[:, 0] != 0.0                         # mapped_row would prepend the origin
+    else:
+        j = np.argmax(f >= trigger_N, axis=1)            # 0 also where no force reaches it
+        past = cols > j[:, None]
+        fj = f.ravel()[j + flat[:, 0]]
+        # every row keeps the rule's own isotonic crossing or takes mapped_row (docstring)
+        upto = int(j.max()) + 1                          # the forces up to every row's crossing
+        scalar |= ((j == 0) | (fj < trigger_N)
+                   | ~np.all(past[:, 1:upto] | (np.diff(f[:, :upto], axis=1) >= 0), axis=1)
+                   | (np.where(past & (cols <= np.argmax(f, axis=1)[:, None]), f, np.inf).min(axis=1) < fj))
+        if n_cols > BIN_COUNT:
+            scalar[:] = True
+        i0 = np.maximum(j - 1, 0) + flat[:, 0]
+        d_lo, f_lo, d_hi = d.ravel()[i0], f.ravel()[i0], d.ravel()[i0 + 1]
+        df = fj - f_lo
+        w = np.where(df > 0, (trigger_N - f_lo) / np.where(df > 0, df, 1.0), 1.0)
+        zero = d_lo + np.clip(w, 0.0, 1.0) * (d_hi - d_lo)
+        before = ~past
+        before[np.arange(n_rows), j] = False             # cut before contact: the origin stands for them
+        d = np.where(before, 0.0, d - zero[:, None])
+        f = np.where(before, 0.0, f)
+    reach = d[:, -1]                                     # rows never go back (recorded)
+    span = max(float(d.max()), float(grid[-1])) - min(float(d.min()), 0.0) + 1.0
+    shift = np.arange(n_rows)[:, None] * span
+    out = np.interp((grid + shift).ravel(), (d + shift).ravel(), f.ravel()).reshape(n_rows, n_grid)
+    out[grid > reach[:, None]] = np.nan
+    for s in np.nonzero(scalar)[0]:
+        out[s] = _on_grid(*mapped_row(grid, runs[s], chain, trigger_N, within_grid=False), grid)
+    return out.sum(axis=0) / n_rows
+
+
+def mapped_row(grid: np.ndarray, f: np.ndarray, chain, trigger_N: Optional[float],
+               within_grid: bool = True) -> Tuple[np.ndarray, np.ndarray]:
+    """One model curve (forces on ``grid``) as the data's are formed: mapped through the chain,
+    recorded, zeroed at the trigger, as (displacement mm, force N) samples, those past the
+    grid's end dropped unless ``within_grid`` is False."""
+    if not chain and trigger_N is None:
+        return grid, f
+    d, f2 = recorded(*apply_chain(*refined_start(grid, f), chain)) if chain else (grid, f)
+    if trigger_N is not None:
+        d, f2 = zeroed_coarse(d, f2, trigger_N)
+    if not within_grid:
+        return d, f2
+    keep = d <= grid[-1] + 1e-9
+    return d[keep], f2[keep]
+
+
+_REFINE_MATRICES: Dict[bytes, Tuple[np.ndarray, np.ndarray]] = {}
+
+
+def refine_matrix(grid: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """(displacements, R): ``refined_start(grid, f)`` is (displacements, the refined start
+    R @ f[:k] followed by f[k:]), k = R's columns: the refinement is linear in the forces,
+    so every seed's is one matrix product."""
+    key = grid.tobytes()
+    got = _REFINE_MATRICES.get(key)
+    if got is None:
+        d0 = refined_start(grid, np.zeros(grid.size))[0]
+        k = min(CHAIN_REFINE_INTERVALS, grid.size - 1) + 1
+        n_fine = d0.size - (grid.size - k)
+        cols = [refined_start(grid, e)[1][:n_fine] for e in np.eye(grid.size)[:k]]
+        got = _REFINE_MATRICES[key] = (d0, np.array(cols).T)
+    return got
 
 
 CHAIN_REFINE_INTERVALS = 12   # grid intervals from the origin resampled before a chain maps them

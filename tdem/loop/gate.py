@@ -263,10 +263,10 @@ def size_range(obj: Objective, model: Model, fit: Fit, threshold: float,
     data are clean, and where a base parameter can stand in for the effect (a stiffer
     cortex and a stiffer stalk leave the same diametral curve) a wide range, with the
     base values that trade against it at its two ends. The gate's threshold is the largest
-    gain of any candidate on the null, larger than one parameter's own; even so, on the
-    analytic stand-in a planted frame compliance lies in its range in 24 of 30 independent
-    datasets, not 95 % (docs/loop.md, "The sizes the data allow"): the chain effects' chi^2 is
-    overconfident there as their bootstrap intervals are.
+    gain of any candidate on the null, larger than one parameter's own. On the analytic
+    stand-in a planted frame compliance lies in its range in 28 of 30 independent datasets
+    (24 of 30 while the model's mean was the chain applied to the seeds' mean curve;
+    docs/loop.md, "The sizes the data allow").
     """
     *first, last = model.candidates
     if len(last.params) != 1:
