@@ -304,6 +304,14 @@ def test_planted_frame_compliance_is_named_and_covered():
     lo, hi = p["bootstrap"]["interval"]
     assert lo <= c_true <= hi, (p["value"], lo, hi)
     assert p["bootstrap"]["sd"] > 0
+    # a chain effect's report says to take the allowed sizes (they held their level on the
+    # stand-in where the bootstrap interval did not), and gives them with their unit
+    sr = next(c for c in rep["candidates"] if c["name"] == "frame_compliance")["size_range"]
+    a, b = sr["range"]
+    assert a <= c_true <= b
+    md = rp.markdown(rep)
+    assert f"**Which range to take**: for a measuring-chain effect" in md
+    assert f"compliance_mm_per_N {a:.3g} mm/N to {b:.3g} mm/N" in md.split("**Which range to take**")[1]
 
 
 def test_planted_cortex_stiffness_is_named():
@@ -318,6 +326,9 @@ def test_planted_cortex_stiffness_is_named():
     # the surrogate is linear between the levels 1 and 4 while the response is quadratic in
     # displacement only: the planted 3 lies inside the interval
     assert lo <= 3.0 <= hi, (p["value"], lo, hi)
+    # an in-specimen effect's bootstrap interval holds its level (docs/loop.md): no advice to
+    # take the allowed sizes instead
+    assert "Which range to take" not in rp.markdown(rep)
 
 
 def test_planted_strength_scatter_leaves_no_second_effect_with_the_catalogues_levels():

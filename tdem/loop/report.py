@@ -224,11 +224,27 @@ def _md_result(rep: dict) -> List[str]:
         L.append(f"| {k} | {p['value']:.4g} | {_f(p['sd'])} | {_f(b.get('sd'))} | "
                  f"{interval_text(b.get('interval'))} | {p['unit']} |")
     L += _md_effect_bounds(rep)
+    L += _md_chain_range(rep)
     if rep.get("comparable_candidates"):
         L += ["", "Within 2 AIC units (comparable support; the cross-validated chi2 decided): "
               + ", ".join(rep["comparable_candidates"]) + "."]
     return L + ["", "Base parameters refitted with it: "
                 + ", ".join(f"{k} = {v:.4g}" for k, v in rep["refit_base_parameters"].items()), ""]
+
+
+def _md_chain_range(rep: dict) -> List[str]:
+    """For a measuring-chain effect, which of its two ranges to take."""
+    c = next((c for c in rep.get("candidates", ()) if c["name"] == rep.get("effect")), None)
+    sr = (c or {}).get("size_range")
+    if not c or c["kind"] != "chain" or not sr:
+        return []
+    # measured on the analytic stand-in, a model per dataset (docs/loop.md, "Coverage of the
+    # intervals"): a planted frame compliance lay in its bootstrap interval in 23 of 28 datasets
+    # and in its allowed sizes in 28 of 30; the fits spread more over repeats than a replicate set
+    return ["", f"**Which range to take**: for a measuring-chain effect the bootstrap interval above has "
+            f"been narrower than the spread of the fits over independent repeats, while the sizes these "
+            f"curves allow, {sr['parameter']} {size_range_span(sr)}, held a planted size at about their "
+            f"level (docs/loop.md, \"Coverage of the intervals\"). Take those as the effect's range."]
 
 
 def _md_not_excluded(rep: dict) -> List[str]:
