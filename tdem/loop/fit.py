@@ -94,8 +94,8 @@ class Model:
 
 def _on_grid(d: np.ndarray, f: np.ndarray, grid: np.ndarray) -> np.ndarray:
     """Samples in increasing displacement (grid, recorded chain, zeroed) on the grid, NaN
-    outside them: np.interp directly, as curve_on_grid would without its sort (this runs for
-    every seed of every residual)."""
+    outside them: np.interp directly, as curve_on_grid would without its sort (the rows of
+    :func:`mapped_mean` that take the rule itself)."""
     if d.size and d[0] > 0:
         d, f = np.concatenate([[0.0], d]), np.concatenate([[0.0], f])
     if d.size < 2 or np.any(np.diff(d) < 0):
