@@ -186,6 +186,9 @@ def _assert_range_covers(rep, name, truth):
     # the sizes the data allow (a profile with the base refitted, at the null gate's threshold)
     sr = _size_range(rep, name)
     assert sr["range"][0] <= truth <= sr["range"][1] and not sr["includes_absent"], sr["range"]
+    if rep["effect"] == name:   # a chain effect added: its stated interval is this range, closed
+        # (a cap that stopped it is moved, as for the bootstrap: tdem.loop.gate.size_range_inside_caps)
+        assert not sr["open_above"] and rep["parameters"][sr["parameter"]]["interval"]["range"] == sr["range"]
 
 
 # --------------------------------------------------------------------------- cheap parts

@@ -304,14 +304,16 @@ def test_planted_frame_compliance_is_named_and_covered():
     lo, hi = p["bootstrap"]["interval"]
     assert lo <= c_true <= hi, (p["value"], lo, hi)
     assert p["bootstrap"]["sd"] > 0
-    # a chain effect's report says to take the allowed sizes (they held their level on the
-    # stand-in where the bootstrap interval did not), and gives them with their unit
+    # a chain effect's stated interval is the sizes the data allow (they held their level on
+    # the stand-in where the bootstrap interval did not); the report says so and why
     sr = next(c for c in rep["candidates"] if c["name"] == "frame_compliance")["size_range"]
     a, b = sr["range"]
     assert a <= c_true <= b
+    assert p["interval"] == {"range": [a, b], "source": "allowed sizes", "level": 0.95}
     md = rp.markdown(rep)
-    assert f"**Which range to take**: for a measuring-chain effect" in md
-    assert f"compliance_mm_per_N {a:.3g} mm/N to {b:.3g} mm/N" in md.split("**Which range to take**")[1]
+    assert f"| compliance_mm_per_N | {p['value']:.4g} | {a:.4g} - {b:.4g} | allowed sizes, 95 % |" in md
+    why = md.split("**The interval of compliance_mm_per_N is the sizes the curves allow**")[1].split("\n")[0]
+    assert f"not its bootstrap interval ({lo:.4g} - {hi:.4g} mm/N)" in why
 
 
 def test_planted_cortex_stiffness_is_named():
@@ -326,9 +328,10 @@ def test_planted_cortex_stiffness_is_named():
     # the surrogate is linear between the levels 1 and 4 while the response is quadratic in
     # displacement only: the planted 3 lies inside the interval
     assert lo <= 3.0 <= hi, (p["value"], lo, hi)
-    # an in-specimen effect's bootstrap interval holds its level (docs/loop.md): no advice to
-    # take the allowed sizes instead
-    assert "Which range to take" not in rp.markdown(rep)
+    # an in-specimen effect's bootstrap interval holds its level (docs/loop.md): it is the one stated
+    assert p["interval"] == {"range": [lo, hi], "source": "bootstrap", "level": 0.95}
+    md = rp.markdown(rep)
+    assert f"| {lo:.4g} - {hi:.4g} | bootstrap, 95 % |" in md and "is the sizes the curves allow" not in md
 
 
 def test_planted_strength_scatter_leaves_no_second_effect_with_the_catalogues_levels():
@@ -443,6 +446,14 @@ def test_an_interval_stopped_by_a_chain_cap_is_redrawn_in_a_wider_range():
     assert p["bootstrap"]["widened_to"] > cap
     lo, hi = p["bootstrap"]["interval"]
     assert hi > cap and lo <= d_toe <= hi, (p["value"], lo, hi, cap)
+    # the sizes the data allow, the interval stated for a chain effect, stopped at the cap the
+    # same way (mini scene: a 1.2 mm toe allowed from 1.12 mm up to the cap 1.42 mm, open
+    # above): searched again with the cap moved, they close inside it
+    sr = next(c for c in rep["candidates"] if c["name"] == "seating_toe")["size_range"]
+    assert sr["widened_to"] > cap and not sr["open_above"] and sr["range"][1] > cap, sr["range"]
+    assert p["interval"]["source"] == "allowed sizes" and p["interval"]["range"] == sr["range"]
+    assert sr["range"][0] <= d_toe <= sr["range"][1]
+    assert f"seating_toe up to {sr['widened_to']:.4g} mm" in rp.markdown(rep)
 
 
 def test_an_effect_at_the_end_of_its_design_range_is_a_limit_with_an_open_interval(tmp_path):

@@ -6,7 +6,8 @@ Usage (from the repository root):
         [--model-seeds N] [--vary-model-seeds] [--test-levels]
 
 For each case: what was planted, what the loop named, the fitted size with its 95 %
-basic-bootstrap interval, and (``--coverage N``) over N datasets (new packings, diameters
+interval as the report states it (the bootstrap's for an effect inside the specimen, the
+allowed sizes for a measuring-chain effect), and (``--coverage N``) over N datasets (new packings, diameters
 and noise each time) how often the named effect was the planted one and how often its
 interval covered the planted size, and how often the sizes the data allow (the candidate's
 profile at the null gate's threshold, named or not) held it. ``--null N`` runs N datasets with nothing planted and
@@ -78,7 +79,8 @@ def describe(rep):
         return "nothing", why
     out = []
     for k, p in rep["parameters"].items():
-        out.append(f"{k} = {p['value']:.3g} ({rp.interval_text(p['bootstrap']['interval'])}) {p['unit']}")
+        out.append(f"{k} = {p['value']:.3g} ({rp.interval_text(p['interval']['range'])}, "
+                   f"{p['interval']['source']}) {p['unit']}")
     extra = f"; second: {rep['second_effect']['name']}" if rep.get("second_effect") else ""
     return rep["effect"], "; ".join(out) + extra + f"; residual: {rep['leftover']['verdict']}"
 
@@ -114,7 +116,7 @@ def main():
         if a.only and not label.startswith(a.only):
             continue
         n = a.null if truth_name is None and label == "nothing" else (a.coverage if truth or a.repeat_all else 1)
-        named, covered, ranged, first, false, best_p, verdicts = 0, 0, 0, None, [], [], {}
+        named, covered, stated, ranged, first, false, best_p, verdicts = 0, 0, 0, 0, None, [], [], {}
         for k in range(a.first_dataset, a.first_dataset + n):
             rep = run(dataset(k, kw), a.replicates, k)
             top = max(rep["candidates"], key=lambda c: c["delta_chi2"])
@@ -138,11 +140,12 @@ def main():
                 if rep["effect"] == truth_name:
                     named += 1
                     covered += rp.covers(rep["parameters"][truth[0]]["bootstrap"]["interval"], truth[1])
+                    stated += rp.covers(rep["parameters"][truth[0]]["interval"]["range"], truth[1])
         if label == "nothing":
             tally = f"nothing added in {named} of {n}" + (f"; added: {', '.join(false)}" if false else "")
         elif truth:
-            tally = (f"{named} of {n} named, {covered} of {named} intervals cover {truth[1]:g}; "
-                     f"the allowed sizes cover it in {ranged} of {n}")
+            tally = (f"{named} of {n} named, {stated} of {named} stated intervals cover {truth[1]:g} "
+                     f"({covered} of {named} bootstrap intervals); the allowed sizes cover it in {ranged} of {n}")
         elif n > 1:
             tally = "; ".join(f"{v} of {n}: {k}" for k, v in sorted(verdicts.items(), key=lambda kv: -kv[1]))
         else:

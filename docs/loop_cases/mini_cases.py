@@ -103,10 +103,18 @@ def main():
             rep = lp.run_loop(cfg, specs, log=lambda *x: None).report
             size, cov = "-", "-"
             if rep["effect"]:
-                size = "; ".join(f"{k} = {p['value']:.3g} ({rp.interval_text(p['bootstrap']['interval'])}) "
-                                 f"{p['unit']}" for k, p in rep["parameters"].items())
+                # the interval the report states (its source: the bootstrap, or for a measuring-chain
+                # effect the allowed sizes), and the bootstrap's beside a stated allowed range
+                size = "; ".join(f"{k} = {p['value']:.3g} ({rp.interval_text(p['interval']['range'])}, "
+                                 f"{p['interval']['source']}"
+                                 + (f"; bootstrap {rp.interval_text(p['bootstrap']['interval'])}"
+                                    if p['interval']['source'] != "bootstrap" else "")
+                                 + f") {p['unit']}" for k, p in rep["parameters"].items())
                 if truth and rep["effect"] == truth[0]:
-                    cov = "yes" if rp.covers(rep["parameters"][truth[1]]["bootstrap"]["interval"], truth[2]) else "no"
+                    q = rep["parameters"][truth[1]]
+                    cov = ("yes" if rp.covers(q["interval"]["range"], truth[2]) else "no") + (
+                        "" if q["interval"]["source"] == "bootstrap"
+                        else f" (bootstrap {'yes' if rp.covers(q['bootstrap']['interval'], truth[2]) else 'no'})")
             named = rep["effect"] or ("nothing (" + rep["withheld"] + ")" if rep.get("withheld") else "nothing")
             if rep.get("second_effect"):
                 named += f" + {rep['second_effect']['name']}"

@@ -320,10 +320,10 @@ def _run_curve_loop(args, conf: dict, cfg: LoopConfig, out: Path) -> int:
     rep = rp.write_outputs(lp.run_loop(cfg, specimens), cfg, out)
     print(f"effect added: {rep['effect'] or 'none (' + (rep.get('withheld') or 'no candidate beats the null') + ')'}")
     for k, p in rep["parameters"].items():
-        b = p.get("bootstrap") or {}
-        iv = b.get("interval")
+        stated = p.get("interval") or {}
+        iv = stated.get("range")
         print(f"  {k} = {p['value']:.4g} {p['unit']}"
-              + (f", 95 % interval {rp.interval_text(iv)} {p['unit']}" if iv else "")
+              + (f", interval {rp.interval_text(iv)} {p['unit']} ({rp.interval_source(stated)})" if iv else "")
               + (f" (at the {p['at_bound']} bound of its range)" if p.get("at_bound")
                  and iv and None in iv else ""))
     if rep.get("effect_look_alikes"):

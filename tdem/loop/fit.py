@@ -304,6 +304,8 @@ def with_fit_mean(obj: Objective, y_fit: np.ndarray) -> Objective:
     return o
 
 
+START_GRID = (0.15, 0.5, 0.85)   # fit_model's default starts along each parameter, as shares of its range
+
 FD_STEP = 1e-3   # finite-difference step of the fits' Jacobian, a fraction of each parameter's range
 
 
@@ -360,7 +362,7 @@ def fit_model(model: Model, obj: Objective, starts: Optional[Sequence[Mapping[st
         starts = [tuple(float(np.clip((st[p.name] - lo[i]) / span[i], 0, 1)) for i, p in enumerate(params))
                   for st in starts] or [()]
     else:
-        starts = list(itertools.product(*([(0.15, 0.5, 0.85)] * k)))[:27] if k else [()]
+        starts = list(itertools.product(*([START_GRID] * k)))[:27] if k else [()]
         # the "absent" value of a candidate is a natural start too
         ref = tuple(float(np.clip((p.reference - lo[i]) / span[i], 0, 1)) for i, p in enumerate(params))
         starts.append(ref)
@@ -399,7 +401,7 @@ def fit_model(model: Model, obj: Objective, starts: Optional[Sequence[Mapping[st
 
 
 def cv_chi2(model: Model, data: CurveSet, sur: CurveSurrogate, n_bins: int, idx: Sequence[int],
-            centre_runs: Optional[np.ndarray] = None) -> float:
+            centre_runs: Optional[np.ndarray] = None, start: Optional[Mapping[str, float]] = None) -> float:
     """Leave-one-out chi^2: fit on all of ``idx`` but one, score the one left out, sum over all.
 
     One held-out specimen is a noisy judge of an effect that is small
@@ -407,11 +409,17 @@ def cv_chi2(model: Model, data: CurveSet, sur: CurveSurrogate, n_bins: int, idx:
     differs from the mean reaction (where its first bonds fail, whether it
     recovers) makes the true effect look worse on it than no effect. Every
     specimen held out once averages that away.
+
+    ``start`` (the model's fit on the fitting set) starts every fold, beside the values
+    where the effects are absent, instead of the whole start grid: a fold lacks one
+    specimen of the set, so its fit lies next to the set's, and the grid cost each fold
+    10-28 descents instead of 2.
     """
+    starts = None if start is None else [dict(start), {p.name: p.reference for p in model.params}]
     total = 0.0
     for i in idx:
         obj = Objective(data, [j for j in idx if j != i], [i], sur, n_bins, centre_runs)
-        total += fit_model(model, obj).holdout_chi2
+        total += fit_model(model, obj, starts=starts).holdout_chi2
     return float(total)
 
 

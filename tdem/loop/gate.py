@@ -17,7 +17,8 @@ from tdem.loop import catalogue as cat
 from tdem.loop.curves import bin_means
 from tdem.loop.surrogate import curve_on_grid
 from tdem.loop.free import widen_suggestion
-from tdem.loop.fit import AIC_TIE, Fit, Model, Objective, adequate, cv_chi2, fit_model, pooled_variance
+from tdem.loop.fit import (AIC_TIE, START_GRID, Fit, Model, Objective, adequate, cv_chi2, fit_model,
+                           pooled_variance)
 
 if TYPE_CHECKING:
     from tdem.loop.loop import BaseStage, Design
@@ -243,6 +244,25 @@ def null_threshold(null: np.ndarray, alpha: float) -> float:
     return float(np.sort(null)[::-1][allowed]) if allowed >= 0 else math.inf
 
 
+def interval_to_take(kind: str, bootstrap: Optional[dict], allowed: Optional[dict], alpha: float) -> Optional[dict]:
+    """The interval a report states for an added effect's size, with its source and level.
+
+    An effect inside the specimen gets its bootstrap interval; a measuring-chain effect the
+    sizes the data allow (:func:`size_range`, the profile within the null gate's threshold: a
+    test inversion at level 1 - alpha). Measured on the analytic stand-in, independent
+    datasets with a model each (docs/loop.md, "Coverage of the intervals"): the bootstrap held
+    a planted cortex factor in 26 of 27 datasets but a planted frame compliance in only 23 of
+    28, its replicates spreading less than the fits do over repeats, while the allowed sizes
+    held the frame compliance in 28 of 30 (and 10 of 10 at 0.15 mm/N)."""
+    if kind == cat.KIND_CHAIN and allowed is not None:
+        lo, hi = allowed["range"]
+        return {"range": [None if allowed["open_below"] else lo, None if allowed["open_above"] else hi],
+                "source": "allowed sizes", "level": 1.0 - alpha}
+    if bootstrap and bootstrap.get("interval"):
+        return {"range": list(bootstrap["interval"]), "source": "bootstrap", "level": bootstrap.get("level", 0.95)}
+    return None
+
+
 # --------------------------------------------------------------------------- the sizes the data allow
 
 SIZE_GRID_POINTS = 17     # profile points across a candidate's range
@@ -326,6 +346,33 @@ def size_range(obj: Objective, model: Model, fit: Fit, threshold: float,
     }
 
 
+def size_range_inside_caps(obj: Objective, model: Model, fit: Fit, threshold: float,
+                           rounds: int = 3) -> Optional[dict]:
+    """:func:`size_range`, with a measuring-chain cap that stops the allowed sizes moved.
+
+    A chain parameter's cap scales with the data; it is a guard, not knowledge
+    (:func:`tdem.loop.loop.widen_capped_chain_effects`). A fit inside it can still have sizes
+    up to it allowed: on the mini scene a planted 1.2 mm toe was fitted 1.34 mm and allowed
+    from 1.12 mm up to the cap, 1.42 mm, a range open above. The range is searched with the
+    cap doubled (up to the effect's limit) until the allowed sizes end inside it, as the
+    bootstrap's replicates are drawn (:func:`_intervals_inside_caps`); ``widened_to`` records
+    the cap used."""
+    sr = size_range(obj, model, fit, threshold)
+    moved: Dict[str, float] = {}
+    for _ in range(rounds):
+        *first, last = model.candidates
+        if sr is None or last.kind != cat.KIND_CHAIN or not sr["open_above"] or not any(
+                p.can_widen() for p in last.params):
+            break
+        last, step = cat.widened(last)
+        model = replace(model, candidate=(*first, last) if first else last)
+        moved.update({k: new for k, (_, new) in step.items()})
+        sr = size_range(obj, model, fit, threshold)
+    if sr is not None and moved:
+        sr["widened_to"] = moved[sr["parameter"]]
+    return sr
+
+
 def _snapped(q: cat.FreeParam, v: float) -> float:
     """A fitted value within round-off of a bound of its range, as that bound (0, not 1e-17)."""
     tol = 1e-9 * (q.upper - q.lower)
@@ -394,9 +441,10 @@ class CandidateJudge:
         self.use_cv = cfg.cross_validate and len(self.every) >= 3
         self.cv_base: Optional[float] = None
 
-    def cv(self, model: Model) -> float:
-        """The leave-one-out chi2 of ``model`` over every specimen."""
-        return cv_chi2(model, self.data, self.surrogate, self.cfg.n_bins, self.every, self.base.centre_runs)
+    def cv(self, model: Model, fit: Fit) -> float:
+        """The leave-one-out chi2 of ``model`` over every specimen, each fold started from ``fit``."""
+        return cv_chi2(model, self.data, self.surrogate, self.cfg.n_bins, self.every, self.base.centre_runs,
+                       start=fit.values)
 
     def _holdout(self, model: Model, fit: Fit, passes: bool):
         """Whether the held-out judge prefers the candidate, why not, and its cross-validated chi2."""
@@ -407,8 +455,8 @@ class CandidateJudge:
         cv = None
         if passes:   # only where the other tests pass: each costs n fits
             if self.cv_base is None:
-                self.cv_base = self.cv(self.base.model)
-            cv = self.cv(model)
+                self.cv_base = self.cv(self.base.model, self.base.fit)
+            cv = self.cv(model, fit)
         return cv is not None and cv < self.cv_base, "cross-validated chi2 not lower", cv
 
     def prefers_second(self, pair: Model, pair_fit: Fit, single: Model, single_fit: Fit):
@@ -417,7 +465,7 @@ class CandidateJudge:
         if not self.use_cv:
             ok = pair_fit.holdout_chi2 is None or pair_fit.holdout_chi2 < single_fit.holdout_chi2
             return ok, pair_fit.holdout_chi2, single_fit.holdout_chi2
-        cv_pair, cv_single = self.cv(pair), self.cv(single)
+        cv_pair, cv_single = self.cv(pair, pair_fit), self.cv(single, single_fit)
         return cv_pair < cv_single, cv_pair, cv_single
 
     def score(self, c: cat.Candidate, model: Model, fit: Fit, log) -> dict:
@@ -437,7 +485,7 @@ class CandidateJudge:
             + ("" if fit.holdout_chi2 is None else f"  held-out chi2 {fit.holdout_chi2:.2f}")
             + ("" if cv is None else f"  cross-validated chi2 {cv:.2f} (base {self.cv_base:.2f})")
             + f"  {why}")
-        allowed = size_range(self.base.objective, model, fit, self.null.threshold)
+        allowed = size_range_inside_caps(self.base.objective, model, fit, self.null.threshold)
         if allowed is not None:
             log(f"  {'':<20} sizes allowed: {size_range_text(allowed)}")
         return {
@@ -529,10 +577,10 @@ def leftovers(cfg, bs: "BaseStage", null: NullGate, winner: Optional[cat.Candida
     leftover = {"chi2": final.chi2, "null_p_value": p_left, "structured": bool(p_left < cfg.alpha)}
     second = None
     thr2 = null_threshold(gains_w.max(axis=1), cfg.alpha) if rest else math.inf
-    pair_fits = [fit_model(m2, obj) for m2 in alt]
+    pair_fits = [fit_model(m2, obj, starts=pair_starts(m2, final)) for m2 in alt]
     # beside the winner, the sizes of each other effect the data allow: what a second effect
     # too small to pass its gate may still be (a frame compliance beside a toe)
-    ranges = {c.name: size_range(obj, m2, f2, thr2) for m2, c, f2 in zip(alt, rest, pair_fits)}
+    ranges = {c.name: size_range_inside_caps(obj, m2, f2, thr2) for m2, c, f2 in zip(alt, rest, pair_fits)}
     leftover["second_size_ranges"] = {k: v for k, v in ranges.items() if v is not None}
     if leftover["structured"] and rest:
         second = _second_effect(cfg, (models[winner.name], final), alt, rest, pair_fits, thr2, judge, leftover)
@@ -540,6 +588,19 @@ def leftovers(cfg, bs: "BaseStage", null: NullGate, winner: Optional[cat.Candida
         leftover["verdict"] = WITHIN_NULL if not leftover["structured"] else NOT_EXPLAINED
     log(f"residual after {winner.name}: null p = {p_left:.3g}; {leftover['verdict']}")
     return Leftovers(leftover, second, intervals)
+
+
+def pair_starts(pair: Model, single: Fit) -> List[Dict[str, float]]:
+    """Starts of the fit of ``pair`` (the winner and a second effect beside it): the winner's
+    fit (``single``) with the second effect absent and at the start grid's three points of
+    its range, and every parameter where the effects are absent (the reference start of
+    :func:`fit_model`). The pair's fit lies along the winner's, moved where the two trade (a
+    toe shrinks as a frame compliance takes its share); the whole grid of three parameters
+    cost 28 descents instead of 5."""
+    (p,) = pair.candidates[-1].params
+    sizes = [p.reference] + [p.lower + q * (p.upper - p.lower) for q in START_GRID]
+    return ([{**single.values, p.name: float(v)} for v in sizes]
+            + [{q.name: q.reference for q in pair.params}])
 
 
 def _second_effect(cfg, single: Tuple[Model, Fit], alt: Sequence[Model], rest: Sequence[cat.Candidate],

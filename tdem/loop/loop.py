@@ -578,9 +578,7 @@ def _curve_report(cfg: LoopConfig, meas: MeasuredSet, des: Design, bs: BaseStage
         "effect_signature": winner.signature if winner else None,
         "effect_look_alikes": (winner.look_alikes or None) if winner else None,
         "comparable_candidates": choice.tied,
-        "parameters": ({k: {**v, "bootstrap": left.intervals.get(k)} for k, v in
-                        next(r for r in results if r["name"] == winner.name)["parameters"].items()}
-                       if winner else {}),
+        "parameters": _effect_parameters(cfg, winner, results, left),
         "refit_base_parameters": {p.name: final.values[p.name] for p in des.base} if final else None,
         "error_before": _errors_pair(base_fit, meas, drop),
         "error_after": _errors_pair(final, meas, drop) if final else None,
@@ -588,6 +586,16 @@ def _curve_report(cfg: LoopConfig, meas: MeasuredSet, des: Design, bs: BaseStage
         "timing": {"simulations": des.n_runs, "simulations_run": des.cache.runs_done,
                    "simulation_wall_s": des.sim_seconds, "total_wall_s": None},
     }
+
+
+def _effect_parameters(cfg: LoopConfig, winner, results, left: gt.Leftovers) -> dict:
+    """The added effect's parameters: the fit, the bootstrap and the interval the report states."""
+    if winner is None:
+        return {}
+    row = next(r for r in results if r["name"] == winner.name)
+    return {k: {**v, "bootstrap": left.intervals.get(k),
+                "interval": gt.interval_to_take(winner.kind, left.intervals.get(k), row["size_range"], cfg.alpha)}
+            for k, v in row["parameters"].items()}
 
 
 # --------------------------------------------------------------------------- summary statistics

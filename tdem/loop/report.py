@@ -217,12 +217,12 @@ def _md_result(rep: dict) -> List[str]:
          f"Residual signature it explains: {rep['effect_signature']}.", "",
          *([f"**The same signature can come from** {rep['effect_look_alikes']}.", ""]
            if rep.get("effect_look_alikes") else []),
-         "| parameter | value | sd (curvature) | sd (bootstrap) | 95 % interval | unit |",
-         "| --- | --- | --- | --- | --- | --- |"]
+         "| parameter | value | interval | interval from | sd (curvature) | sd (bootstrap) | unit |",
+         "| --- | --- | --- | --- | --- | --- | --- |"]
     for k, p in rep["parameters"].items():
-        b = p.get("bootstrap") or {}
-        L.append(f"| {k} | {p['value']:.4g} | {_f(p['sd'])} | {_f(b.get('sd'))} | "
-                 f"{interval_text(b.get('interval'))} | {p['unit']} |")
+        b, iv = p.get("bootstrap") or {}, p.get("interval") or {}
+        L.append(f"| {k} | {p['value']:.4g} | {interval_text(iv.get('range'))} | {interval_source(iv)} | "
+                 f"{_f(p['sd'])} | {_f(b.get('sd'))} | {p['unit']} |")
     L += _md_effect_bounds(rep)
     L += _md_chain_range(rep)
     if rep.get("comparable_candidates"):
@@ -232,19 +232,29 @@ def _md_result(rep: dict) -> List[str]:
                 + ", ".join(f"{k} = {v:.4g}" for k, v in rep["refit_base_parameters"].items()), ""]
 
 
+def interval_source(iv: Mapping) -> str:
+    """Where a stated interval comes from, with its level: 'allowed sizes, 95 %'."""
+    return f"{iv['source']}, {100 * iv['level']:.0f} %" if iv else "-"
+
+
 def _md_chain_range(rep: dict) -> List[str]:
-    """For a measuring-chain effect, which of its two ranges to take."""
-    c = next((c for c in rep.get("candidates", ()) if c["name"] == rep.get("effect")), None)
-    sr = (c or {}).get("size_range")
-    if not c or c["kind"] != "chain" or not sr:
-        return []
-    # measured on the analytic stand-in, a model per dataset (docs/loop.md, "Coverage of the
-    # intervals"): a planted frame compliance lay in its bootstrap interval in 23 of 28 datasets
-    # and in its allowed sizes in 28 of 30; the fits spread more over repeats than a replicate set
-    return ["", f"**Which range to take**: for a measuring-chain effect the bootstrap interval above has "
-            f"been narrower than the spread of the fits over independent repeats, while the sizes these "
-            f"curves allow, {sr['parameter']} {size_range_span(sr)}, held a planted size at about their "
-            f"level (docs/loop.md, \"Coverage of the intervals\"). Take those as the effect's range."]
+    """Why a measuring-chain effect's interval is the sizes the data allow, and its bootstrap's."""
+    lines = []
+    for k, p in rep["parameters"].items():
+        iv, b = p.get("interval") or {}, p.get("bootstrap") or {}
+        if iv.get("source") != "allowed sizes":
+            continue
+        # measured on the analytic stand-in, a model per dataset (docs/loop.md, "Coverage of the
+        # intervals"): a planted frame compliance lay in its bootstrap interval in 23 of 28
+        # datasets and in its allowed sizes in 28 of 30; the fits spread more over repeats than
+        # a replicate set does
+        lines += ["", f"**The interval of {k} is the sizes the curves allow** (its profile with the base "
+                  f"refitted, within the null gate's threshold), not its bootstrap interval "
+                  f"({interval_text(b.get('interval'))} {p['unit']}): for a measuring-chain effect the "
+                  f"bootstrap has been narrower than the spread of the fits over independent repeats, while "
+                  f"the allowed sizes held a planted size at about their level (docs/loop.md, \"Coverage of "
+                  f"the intervals\")."]
+    return lines
 
 
 def _md_not_excluded(rep: dict) -> List[str]:
@@ -296,13 +306,13 @@ def _md_effect_bounds(rep: dict) -> List[str]:
               f"open on that side; {how}."]
     for k, p in rep["parameters"].items():
         if (p.get("bootstrap") or {}).get("past_range") == "upper":
-            L += ["", f"The interval of {k} reaches past the last design level ({p['bounds'][1]:.4g} "
+            L += ["", f"The bootstrap interval of {k} reaches past the last design level ({p['bounds'][1]:.4g} "
                   f"{p['unit']}): no simulation bounds it there, so its upper end is open; add a design "
                   f"level beyond it (--levels {k}=...) to close it."]
     for k, p in rep["parameters"].items():
         wide = (p.get("bootstrap") or {}).get("widened_to")
         if wide:
-            L += ["", f"The replicates of {k} reached the cap {p['bounds'][1]:.4g} of its range; its interval "
+            L += ["", f"The replicates of {k} reached the cap {p['bounds'][1]:.4g} of its range; its bootstrap interval "
                   f"was drawn with the cap moved to {wide:.4g} (the fit is inside the cap)."]
     for k, (old, new) in (rep.get("widened_bounds") or {}).items():
         L += ["", f"The fit reached the cap {old:.4g} of {k}, which scales with the measured rupture "
@@ -428,6 +438,11 @@ def _md_size_ranges(rep: dict) -> List[str]:
                           for k, (a, b) in sr["others_at_ends"].items())
         L.append(f"| {c['name']} | {size_range_span(sr, '.4g', with_unit=False)} "
                  f"| {sr['unit']} | {'allowed' if sr['includes_absent'] else 'rejected'} | {ends} |")
+    moved = [f"{c['name']} up to {c['size_range']['widened_to']:.4g} {c['size_range']['unit']}"
+             for c in rows if c["size_range"].get("widened_to") is not None]
+    if moved:
+        L += ["", "Allowed up to the cap of their range, which scales with the data, these were searched "
+              "with the cap moved: " + ", ".join(moved) + "."]
     return L + [""]
 
 
