@@ -247,3 +247,17 @@ def test_first_contact_ignores_a_spike_before_contact_but_not_a_lost_contact():
     lost = np.where(d >= 1.5, np.maximum(0.0, (d - 1.5) * 0.3), lost)
     lost = np.where(d >= 1.5 + 0.035 / 0.3, 0.035 + (d - 1.5 - 0.035 / 0.3) * 0.8, lost)
     assert curve.first_contact(d, lost, 0.018)[1] == pytest.approx(1.5 + 0.018 / 0.3, abs=1e-9)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.floats(-1e6, 1e6, allow_nan=False, allow_subnormal=False), min_size=1, max_size=80),
+       st.booleans())
+def test_lean_median_is_numpys_bit_for_bit(values, with_nan):
+    # the stiffness and noise rules call it instead of np.median (their cost in the loop's fits)
+    a = np.array(values)
+    if with_nan:
+        a[len(a) // 2] = np.nan
+    ref = float(np.median(a))
+    got = curve._median(a)
+    assert got == ref or (np.isnan(ref) and np.isnan(got))
+    assert np.isnan(curve._median(np.array([])))

@@ -64,6 +64,7 @@ Rules, in one place:
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Optional, Tuple, Union
 
@@ -211,6 +212,20 @@ def find_yield(displacement_mm, force_N, slope_fraction: float = 0.1, window_mm:
     return None
 
 
+def _median(a: np.ndarray) -> float:
+    """np.median of a 1-d array, bit for bit (the mean of the two middle values of an even
+    count, NaN if any value is), without its generic machinery: the loop's fits take the
+    scalars of every packing seed at every step, and np.median's overhead was half their cost."""
+    n = a.size
+    if n == 0 or np.isnan(a).any():
+        return float("nan")
+    k = n // 2
+    if n % 2:
+        return float(np.partition(a, k)[k])
+    p = np.partition(a, (k - 1, k))
+    return float((p[k - 1] + p[k]) / 2.0)
+
+
 def estimate_noise_sd(force_N) -> float:
     """Sd of white noise on a smooth, finely sampled signal, from second differences.
 
@@ -223,20 +238,29 @@ def estimate_noise_sd(force_N) -> float:
     if x.size < 5:
         return float("nan")
     d2 = x[2:] - 2.0 * x[1:-1] + x[:-2]
-    mad = np.median(np.abs(d2 - np.median(d2)))
+    mad = _median(np.abs(d2 - _median(d2)))
     return float(1.4826 * mad / np.sqrt(6.0))
+
+
+@functools.lru_cache(maxsize=512)
+def _pairs(n: int) -> Tuple[np.ndarray, np.ndarray]:
+    """Index pairs i < j of n points, kept: the loop's summary fits take a stiffness of every
+    packing seed at every step, and building these was a fifth of their time."""
+    i, j = np.triu_indices(n, k=1)
+    i.flags.writeable = j.flags.writeable = False
+    return i, j
 
 
 def _theil_sen(x: np.ndarray, y: np.ndarray) -> float:
     if x.size > 400:  # pairwise slopes are O(n^2): thin evenly, the median hardly moves
         keep = np.linspace(0, x.size - 1, 400).round().astype(int)
         x, y = x[keep], y[keep]
-    i, j = np.triu_indices(x.size, k=1)
+    i, j = _pairs(x.size)
     dx = x[j] - x[i]
     ok = dx != 0
     if not np.any(ok):
         return float("nan")
-    return float(np.median((y[j] - y[i])[ok] / dx[ok]))
+    return _median((y[j] - y[i])[ok] / dx[ok])
 
 
 def initial_stiffness(
