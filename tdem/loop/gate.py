@@ -251,8 +251,8 @@ def interval_to_take(kind: str, bootstrap: Optional[dict], allowed: Optional[dic
     sizes the data allow (:func:`size_range`, the profile within the null gate's threshold: a
     test inversion at level 1 - alpha). Measured on the analytic stand-in, independent
     datasets with a model each (docs/loop.md, "Coverage of the intervals"): the bootstrap held
-    a planted cortex factor in 26 of 27 datasets but a planted frame compliance in only 23 of
-    28, its replicates spreading less than the fits do over repeats, while the allowed sizes
+    a planted cortex factor in 26 of 27 datasets but a planted frame compliance in only 24 of
+    29, its replicates spreading less than the fits do over repeats, while the allowed sizes
     held the frame compliance in 28 of 30 (and 10 of 10 at 0.15 mm/N)."""
     if kind == cat.KIND_CHAIN and allowed is not None:
         lo, hi = allowed["range"]

@@ -244,16 +244,12 @@ def _md_chain_range(rep: dict) -> List[str]:
         iv, b = p.get("interval") or {}, p.get("bootstrap") or {}
         if iv.get("source") != "allowed sizes":
             continue
-        # measured on the analytic stand-in, a model per dataset (docs/loop.md, "Coverage of the
-        # intervals"): a planted frame compliance lay in its bootstrap interval in 23 of 28
-        # datasets and in its allowed sizes in 28 of 30; the fits spread more over repeats than
-        # a replicate set does
         lines += ["", f"**The interval of {k} is the sizes the curves allow** (its profile with the base "
                   f"refitted, within the null gate's threshold), not its bootstrap interval "
-                  f"({interval_text(b.get('interval'))} {p['unit']}): for a measuring-chain effect the "
-                  f"bootstrap has been narrower than the spread of the fits over independent repeats, while "
-                  f"the allowed sizes held a planted size at about their level (docs/loop.md, \"Coverage of "
-                  f"the intervals\")."]
+                  f"({interval_text(b.get('interval'))} {p['unit']}): on independent repeats with a planted "
+                  f"measuring-chain effect the bootstrap intervals held it less often than their level (a frame "
+                  f"compliance in 24 of 29 at 95 %; their replicates spread less than the fits do), the allowed "
+                  f"sizes at about their level (28 of 30; docs/loop.md, \"Coverage of the intervals\")."]
     return lines
 
 
