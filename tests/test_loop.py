@@ -439,7 +439,7 @@ def test_planted_cortex_stiffness_is_not_excluded_and_trades_against_the_base(si
     assert _size_range(clean, "cortex_stiffness")["range"][1] < 3.0
 
 
-@pytest.mark.xfail(strict=True, reason="issue 15, open: on the mini scene a 3x stiffer cortex and a stiffer base "
+@pytest.mark.xfail(strict=True, reason="issue 15, blocked on this (the curves do not identify it): on the mini scene a 3x stiffer cortex and a stiffer base "
                    "leave the same curve. With the base range widened to 4.0e7-6.4e7 N/m^3, as the withheld "
                    "verdict asks, the base alone fits 6.39e7 and the residual is within its null (p 0.16). "
                    "Simulated directly with 20 fit specimens and scored by the loop's objective, the truth "
@@ -450,7 +450,7 @@ def test_planted_cortex_stiffness_is_named_once_the_base_range_is_widened(sims):
     assert _widened_cortex_report(sims)["effect"] == "cortex_stiffness"
 
 
-@pytest.mark.xfail(strict=True, reason="issue 15, open: since 2026-12-22 not named on this draw (the test above). Before, "
+@pytest.mark.xfail(strict=True, reason="issue 15, blocked on this (the curves do not identify it): since 2026-12-22 not named on this draw (the test above). Before, "
                    "the cortex factor was fitted 2.12 against the planted 3. "
                    "With the surrogate's level error in the bootstrap its interval is 1.03-2.95 (before 1.29-2.84); "
                    "on the rng-6 draw it covers (1.18-3.07). Simulated with 6 seeds, points 0.1 apart in the "
@@ -638,7 +638,7 @@ def test_two_chain_effects_at_once_the_second_is_not_excluded_beside_the_first(s
     assert "Beside seating_toe, the sizes of a second effect the data allow" in rp.markdown(rep)
 
 
-@pytest.mark.xfail(strict=True, reason="issue 15, open: on five specimens the pair is not told apart from a "
+@pytest.mark.xfail(strict=True, reason="issue 15, blocked on this (the curves do not identify it): on five specimens the pair is not told apart from a "
                    "larger toe: the toe is named (1.6 mm, the frame's share in its size). On fresh packings the "
                    "frame is added as the second effect, sized within its sd of 0.3 mm/N, in 0 of 6 draws with 5 "
                    "fit specimens, 2 of 6 with 10, and 0-3 of 3 with 12-20 depending on the centre packings "
