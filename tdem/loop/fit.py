@@ -44,6 +44,11 @@ class Model:
     def params(self) -> List[cat.FreeParam]:
         return list(self.base) + [p for c in self.candidates for p in c.params]
 
+    def reference_values(self) -> Dict[str, float]:
+        """Every parameter at its reference: the base at the scene's values, every effect absent
+        (a natural start of a fit)."""
+        return {p.name: p.reference for p in self.params}
+
     def _chain(self, values: Mapping[str, float]):
         chain = []
         for c in self.candidates:
@@ -415,7 +420,7 @@ def cv_chi2(model: Model, data: CurveSet, sur: CurveSurrogate, n_bins: int, idx:
     specimen of the set, so its fit lies next to the set's, and the grid cost each fold
     10-28 descents instead of 2.
     """
-    starts = None if start is None else [dict(start), {p.name: p.reference for p in model.params}]
+    starts = None if start is None else [dict(start), model.reference_values()]
     total = 0.0
     for i in idx:
         obj = Objective(data, [j for j in idx if j != i], [i], sur, n_bins, centre_runs)

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
-from typing import TYPE_CHECKING, Dict, List, Mapping, Optional, Sequence, Tuple
+from typing import TYPE_CHECKING, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 from scipy import stats
@@ -203,28 +203,42 @@ def _past_design_range(model: Model, fraction: float) -> Tuple[Model, Dict[str, 
     return replace(model, candidate=cand, surrogate=model.surrogate.extended(uppers)), uppers
 
 
+def _with_chain_caps_moved(model: Model, compute: Callable[[Model], Optional[dict]],
+                           stopped_at_cap: Callable[[dict, cat.Candidate], bool],
+                           rounds: int = 3) -> Tuple[Optional[dict], Dict[str, float]]:
+    """``compute(model)``, done again with the cap of the model's last effect doubled (up to
+    its limit) while that effect is a measuring-chain one and ``stopped_at_cap(result,
+    effect)``. A chain cap scales with the data (:func:`tdem.loop.loop.widen_capped_chain_effects`
+    moves it when the fit reaches it); it is a guard, not knowledge. Returns the result and
+    {parameter: cap used} of the caps moved."""
+    out = compute(model)
+    moved: Dict[str, float] = {}
+    for _ in range(rounds):
+        if out is None or not model.candidates:
+            break
+        *first, last = model.candidates
+        if last.kind != cat.KIND_CHAIN or not stopped_at_cap(out, last):
+            break
+        last, step = cat.widened(last)
+        model = replace(model, candidate=(*first, last) if first else last)
+        moved.update({k: new for k, (_, new) in step.items()})
+        out = compute(model)
+    return out, moved
+
+
 def _intervals_inside_caps(obj: Objective, model: Model, fit: Fit, n_rep: int, rng: np.random.Generator,
                            rounds: int = 3) -> Dict[str, dict]:
     """:func:`bootstrap_parameters`, with a measuring-chain cap that clips an interval moved.
 
-    A chain parameter's cap scales with the data (:func:`tdem.loop.loop.widen_capped_chain_effects`
-    moves it when the fit reaches it). A fit just inside it can still have its
-    replicates stopped there: on fresh packings a planted 1.2 mm toe was fitted
-    1.16 mm with the interval 1.09-1.225 mm, the cap. The fit stays; the
-    replicates get the doubled range (``widened_to`` records it)."""
-    out = bootstrap_parameters(obj, model, fit, n_rep, rng)
-    moved: Dict[str, float] = {}
-    for _ in range(rounds):
-        c = model.candidate
-        if c is None or isinstance(c, (tuple, list)) or c.kind != cat.KIND_CHAIN:
-            break
-        if not any(p.can_widen() and out[p.name]["interval"][1] is not None
-                   and out[p.name]["interval"][1] >= p.upper - 1e-3 * (p.upper - p.lower) for p in c.params):
-            break
-        c, step = cat.widened(c)
-        model = replace(model, candidate=c)
-        moved.update({k: new for k, (_, new) in step.items()})
-        out = bootstrap_parameters(obj, model, fit, n_rep, rng)
+    A fit just inside the cap can still have its replicates stopped there: on fresh
+    packings a planted 1.2 mm toe was fitted 1.16 mm with the interval 1.09-1.225 mm, the
+    cap. The fit stays; the replicates get the doubled range (``widened_to`` records it)."""
+    def reached(out: dict, c: cat.Candidate) -> bool:
+        return any(p.can_widen() and out[p.name]["interval"][1] is not None
+                   and out[p.name]["interval"][1] >= p.upper - 1e-3 * (p.upper - p.lower) for p in c.params)
+
+    out, moved = _with_chain_caps_moved(model, lambda m: bootstrap_parameters(obj, m, fit, n_rep, rng),
+                                        reached, rounds)
     for k, new in moved.items():
         out[k]["widened_to"] = new
     return out
@@ -350,24 +364,14 @@ def size_range_inside_caps(obj: Objective, model: Model, fit: Fit, threshold: fl
                            rounds: int = 3) -> Optional[dict]:
     """:func:`size_range`, with a measuring-chain cap that stops the allowed sizes moved.
 
-    A chain parameter's cap scales with the data; it is a guard, not knowledge
-    (:func:`tdem.loop.loop.widen_capped_chain_effects`). A fit inside it can still have sizes
-    up to it allowed: on the mini scene a planted 1.2 mm toe was fitted 1.34 mm and allowed
-    from 1.12 mm up to the cap, 1.42 mm, a range open above. The range is searched with the
-    cap doubled (up to the effect's limit) until the allowed sizes end inside it, as the
-    bootstrap's replicates are drawn (:func:`_intervals_inside_caps`); ``widened_to`` records
-    the cap used."""
-    sr = size_range(obj, model, fit, threshold)
-    moved: Dict[str, float] = {}
-    for _ in range(rounds):
-        *first, last = model.candidates
-        if sr is None or last.kind != cat.KIND_CHAIN or not sr["open_above"] or not any(
-                p.can_widen() for p in last.params):
-            break
-        last, step = cat.widened(last)
-        model = replace(model, candidate=(*first, last) if first else last)
-        moved.update({k: new for k, (_, new) in step.items()})
-        sr = size_range(obj, model, fit, threshold)
+    A fit inside the cap can still have sizes up to it allowed: on the mini scene a planted
+    1.2 mm toe was fitted 1.34 mm and allowed from 1.12 mm up to the cap, 1.42 mm, a range
+    open above. The range is searched with the cap doubled until the allowed sizes end inside
+    it, as the bootstrap's replicates are drawn (:func:`_intervals_inside_caps`);
+    ``widened_to`` records the cap used."""
+    sr, moved = _with_chain_caps_moved(
+        model, lambda m: size_range(obj, m, fit, threshold),
+        lambda sr, c: sr["open_above"] and any(p.can_widen() for p in c.params), rounds)
     if sr is not None and moved:
         sr["widened_to"] = moved[sr["parameter"]]
     return sr
@@ -600,7 +604,7 @@ def pair_starts(pair: Model, single: Fit) -> List[Dict[str, float]]:
     (p,) = pair.candidates[-1].params
     sizes = [p.reference] + [p.lower + q * (p.upper - p.lower) for q in START_GRID]
     return ([{**single.values, p.name: float(v)} for v in sizes]
-            + [{q.name: q.reference for q in pair.params}])
+            + [pair.reference_values()])
 
 
 def _second_effect(cfg, single: Tuple[Model, Fit], alt: Sequence[Model], rest: Sequence[cat.Candidate],
