@@ -74,7 +74,7 @@ def taichi_cpu():
 # are handed out in this order, the longest first, so that no long file starts last while the
 # other worker idles. CPU seconds per file: docs/testing.md. Files not listed follow in the
 # usual order.
-LONGEST_FIRST = ["test_loop.py", "test_vulkan.py", "test_ensemble.py",
+LONGEST_FIRST = ["test_loop.py", "test_loop_last_bits.py", "test_vulkan.py", "test_ensemble.py",
                  "test_parallel_bond.py", "test_orss_compression.py", "test_viewer.py", "test_hertz_mindlin.py",
                  "test_loop_analytic.py", "test_benchmarks_smoke.py", "test_scenes.py", "test_reliability.py",
                  "test_backends.py", "test_precision.py"]
@@ -82,7 +82,7 @@ LONGEST_FIRST = ["test_loop.py", "test_vulkan.py", "test_ensemble.py",
 
 # Files whose fixtures or tests step whole specimens (the mini or coarse stalk) or sweeps of
 # runs: marked `simulation`, left out of the quick default run (pyproject.toml addopts)
-SIMULATION_FILES = {"test_loop.py", "test_vulkan.py", "test_ensemble.py",
+SIMULATION_FILES = {"test_loop.py", "test_loop_last_bits.py", "test_vulkan.py", "test_ensemble.py",
                     "test_orss_compression.py", "test_viewer.py", "test_benchmarks_smoke.py",
                     "test_engine_reuse.py", "test_scenes.py", "test_reliability.py"}
 

@@ -294,16 +294,34 @@ def test_spheres_settle_in_a_box_at_rest_and_inside():
     scene = particle_scene(pos, rad, walls=walls, mats=(soft, steel), restitution=0.3, friction=0.5, rolling=0.05,
                            gravity=(0, 0, -9.81), dt_fraction=0.3)
     sim = Simulation(scene)
-    while sim.time_s < 0.6:
+    weight = float(np.sum(sim.mass_kg) * 9.81)
+    # Read the pile once it is at rest by a stated bound, not at a fixed time: when it comes to
+    # rest is a matter of the last bits (another CPU settles the same pour at another moment).
+    # At rest: no bead faster than 5 mm/s and 1e-9 J in all (an rms speed of 0.3 mm/s over the
+    # pile's 27 g). The damped pile gets there within 1.5 s of simulated time.
+    def at_rest():
+        speed = np.linalg.norm(sim.state()["velocity"], axis=1)
+        return speed.max() < 5e-3 and sim.kinetic_energy_J() < 1e-9
+
+    while sim.time_s < 0.3 or not at_rest():
+        assert sim.time_s < 1.5, f"the pile did not come to rest: {sim.kinetic_energy_J():.2e} J at {sim.time_s:.2f} s"
         sim.step(500)
     st = sim.state()
     x, r = st["position"], st["radius"]
-    speed = np.linalg.norm(st["velocity"], axis=1)
-    assert speed.max() < 5e-3                      # at rest (m/s)
     # no sphere inside a wall beyond its elastic overlap under the pile's weight
     gaps = np.stack([x[:, 2], x[:, 0] + half, half - x[:, 0], x[:, 1] + half, half - x[:, 1]], 1) - r[:, None]
     assert gaps.min() > -0.05 * r.min()
-    # the floor carries the weight of the pile
-    f_floor = sim.wall_forces_N()[0]
-    weight = float(np.sum(sim.mass_kg) * 9.81)
-    assert -f_floor[2] == pytest.approx(weight, rel=0.05)
+    # At rest the walls together carry the pile's weight: exact for the time average (the beads'
+    # momentum does not grow), while one sample holds the residual rattle (sd 0.6 % of the weight
+    # here). How the weight splits between the floor and the side walls is the friction's
+    # history (a pile that rebounded leaves the side walls pulling down, Janssen's the reverse),
+    # bounded by Coulomb: the side walls' vertical force is at most mu times their normal force.
+    samples = []
+    for _ in range(400):
+        sim.step(5)
+        samples.append(sim.wall_forces_N())
+    f = np.mean(samples, axis=0)
+    assert -f[:, 2].sum() == pytest.approx(weight, rel=0.01)
+    side_normal = np.abs(f[1:3, 0]).sum() + np.abs(f[3:5, 1]).sum()
+    assert abs(f[1:, 2].sum()) <= 0.5 * side_normal
+    assert -f[0, 2] > 0.5 * weight

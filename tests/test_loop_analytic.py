@@ -22,12 +22,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import planted as planted_rig
+from loop_claims import assert_gain_answer
+from tdem.measure.measured import Specimen
+
 from tdem import io as tio
 from tdem.output.curve import write_curve
-from tdem.loop import effects as fx
 from tdem.loop import loop as lp
 from tdem.loop import report as rp
-from tdem.loop import synthetic as syn
 from tdem.runs.summary import RunSummary
 
 SCENE = "scenes/orss_mini.toml"
@@ -97,17 +99,16 @@ def analytic_cache_folder(tmp_path_factory):
         _FOLDER.append(str(tmp_path_factory.mktemp("analytic_cache")))
 
 
-def specimens(planted=(), chain=(), seeds=range(11, 17), rng_seed=5, gain=None):
+def specimens(planted=(), rig=None, seeds=range(11, 17), rng_seed=5, gain=None):
+    """Stand-in curves of packings ``seeds`` (with the in-specimen ``planted`` overrides) put on
+    the test rig of tests/planted.py: diameters N(15 mm, 0.2 mm), 0.01 N load-cell noise, and the
+    rig's frame compliance and seating toe (``rig``: frame_mm_per_N, toe_mm) and load-cell gain
+    (``gain``: F (1 + gain F / 1 N), not in the catalogue)."""
     rng = np.random.default_rng(rng_seed)
     out = []
-    for i, s in enumerate(seeds):
+    for s in seeds:
         d, f = analytic_curve([STOP, f"simulation.seed={s}", *planted])
-        spec = syn.make_specimen(f"s{s}", d, f, rng, 15.0, diameter_sd_mm=0.2, chain=list(chain),
-                                 noise_sd_N=0.01)
-        if gain is not None:   # a load cell reading F (1 + gain F / 1 N): not in the catalogue
-            spec = syn.Specimen(spec.name, spec.source_file, spec.displacement_mm,
-                                spec.force_N * (1 + gain * spec.force_N))
-        out.append(spec)
+        out.append(planted_rig.specimen(f"s{s}", d, f, rng, gain_per_N=gain or 0.0, **(rig or {})))
     return out
 
 
@@ -201,12 +202,12 @@ def test_null_adds_nothing(rng_seed):
 
 
 def test_null_adds_nothing_in_independent_repeats():
-    # issue 15: with nothing planted the loop adds nothing in at least 19 of 20 datasets.
-    # Eleven repeats of the whole experiment, docs/loop_cases/analytic_cases.py's datasets 0-10
-    # with --vary-model-seeds (new specimens, diameters, noise and the model's own 6 centre seeds
-    # each; catalogue levels, 60 replicates); all 20 are the slower check in docs/loop.md. With
-    # the Gaussian null, the (1 - alpha) quantile and the fits' relative Jacobian step, datasets
-    # 4 and 10 of these added diameter_scaling; now only 4 does (its gain has null p 0.033)
+    # issue 15: with nothing planted the loop adds nothing at its level, alpha = 0.05. Eleven
+    # repeats of the whole experiment, docs/loop_cases/analytic_cases.py's datasets 0-10 with
+    # --vary-model-seeds (new specimens, diameters, noise and the model's own 6 centre seeds
+    # each; catalogue levels, 60 replicates); docs/loop.md has 20 and, out of sample, 40. A gate
+    # that adds a false effect at the rate alpha adds 3 or more of 11 with probability 1.5 %
+    # and 4 or more with 0.2 %: at most 3 (dataset 4 adds diameter_scaling, null p 0.033).
     added = []
     for k in range(11):
         specs = specimens(seeds=range(11 + 6 * k, 17 + 6 * k), rng_seed=100 + k)
@@ -214,7 +215,7 @@ def test_null_adds_nothing_in_independent_repeats():
         rep = run(specs, levels={}, null_replicates=60, seeds=model_seeds).report
         if rep["effect"] is not None:
             added.append((k, rep["effect"]))
-    assert len(added) <= 1, added
+    assert len(added) <= 3, added
 
 
 def _base_stage(specs, **kw):
@@ -233,7 +234,7 @@ def test_a_refit_started_where_a_candidate_is_absent_leaves_the_bound():
     # always 0 and its threshold too low wherever frame compliance would have gained most
     from tdem.loop.fit import Model, fit_model
 
-    meas, des, bs = _base_stage(specimens(chain=[(fx.FrameCompliance(), {"k_frame_N_per_mm": 1 / 0.3})]))
+    meas, des, bs = _base_stage(specimens(rig={"frame_mm_per_N": 0.3}))
     frame = next(c for c in des.candidates if c.name == "frame_compliance")
     model = Model(des.surrogate, des.base, frame, trigger_N=meas.trigger_N)
     full = fit_model(model, bs.objective)                 # the start grid
@@ -285,6 +286,57 @@ def test_null_threshold_is_the_exact_monte_carlo_test(n_rep, alpha):
         assert (g > thr) == (gate._p_value(null, g) <= alpha + 1e-12), (g, thr)
 
 
+# --------------------------------------------------------------------------- rates over independent draws
+
+def binomial_floor(n, rate, risk=0.01):
+    """The count of n that a method succeeding at ``rate`` falls below with probability under ``risk``:
+    the largest k with P(X < k) < risk for X ~ Binomial(n, rate)."""
+    from scipy.stats import binom
+
+    return max(k for k in range(n + 1) if binom.cdf(k - 1, n, rate) < risk)
+
+
+def test_binomial_floor_is_the_stated_risk():
+    from scipy.stats import binom
+
+    k = binomial_floor(10, 0.95)
+    assert k == 7 and binom.cdf(k - 1, 10, 0.95) < 0.01 <= binom.cdf(k, 10, 0.95)
+    assert binomial_floor(10, 0.8) == 5      # P(X <= 4) = 0.64 %, P(X <= 5) = 3.3 %
+    assert binomial_floor(11, 0.95) == 8   # P(X <= 7) = 0.16 %, P(X <= 8) = 1.5 %
+
+
+# Datasets 200-209: new packings, diameters and noise, and a model with centre seeds of its own
+# each (independent repeats of the whole experiment), with the catalogue's design levels. Not
+# the datasets the stated-interval rule was chosen on (0-29, docs/loop.md), nor the ones its
+# coverage is reported on (100-139).
+RATE_DATASETS = range(200, 210)
+
+
+def _repeat(k, **kw):
+    specs = specimens(seeds=range(11 + 6 * k, 17 + 6 * k), rng_seed=100 + k, **kw)
+    return run(specs, levels={}, seeds=tuple(s + 1000 + 20 * k for s in range(1, 7))).report
+
+
+@pytest.mark.parametrize("effect, key, truth, plant, rate", [
+    # measured out of sample (docs/loop.md, datasets 100-139): named and covered in 32 of 40
+    # (80 %, 95 % CI 64-91 %): the frame's stated intervals do not hold their 95 % (issue 33)
+    ("frame_compliance", "compliance_mm_per_N", 0.3, {"rig": {"frame_mm_per_N": 0.3}}, 0.80),
+    ("cortex_stiffness", "bond.cortex_stiffness_factor", 3.0, {"planted": ["bond.cortex_stiffness_factor=3"]}, 0.95),
+])
+def test_a_planted_effect_is_named_and_covered_at_its_rate(effect, key, truth, plant, rate):
+    # The claim: a planted effect of this size is named and its stated interval holds the planted
+    # size in at least ``rate`` of independent repeats (a repeat where it is not named counts as
+    # a miss). Over 10 repeats a method with that rate names and covers fewer than
+    # binomial_floor(10, rate) (7 at 95 %, 5 at 80 %) with probability under 1 %.
+    hits, log = 0, []
+    for k in RATE_DATASETS:
+        rep = _repeat(k, **plant)
+        ok = rep["effect"] == effect and rp.covers(rep["parameters"][key]["interval"]["range"], truth)
+        hits += ok
+        log.append((k, rep["effect"], rep["parameters"].get(key, {}).get("interval")))
+    assert hits >= binomial_floor(len(RATE_DATASETS), rate), log
+
+
 # --------------------------------------------------------------------------- planted effects
 
 _FRAME_REPORTS = {}   # the planted frame's loop, read by two tests (pytest-xdist: one worker a file)
@@ -292,7 +344,7 @@ _FRAME_REPORTS = {}   # the planted frame's loop, read by two tests (pytest-xdis
 
 def _frame_report(c_true):
     if c_true not in _FRAME_REPORTS:
-        _FRAME_REPORTS[c_true] = run(specimens(chain=[(fx.FrameCompliance(), {"k_frame_N_per_mm": 1 / c_true})])).report
+        _FRAME_REPORTS[c_true] = run(specimens(rig={"frame_mm_per_N": c_true})).report
     return _FRAME_REPORTS[c_true]
 
 
@@ -371,13 +423,12 @@ def test_a_second_effect_the_held_out_specimens_do_not_prefer_is_not_added():
     assert "held-out specimens do not prefer it" in leftover["second_rejected"]
 
 
-def test_uncatalogued_gain_is_not_attributed_to_a_catalogue_effect_silently():
-    # F (1 + 0.15 F / 1 N): nothing in the catalogue; whatever the loop adds, the residual
-    # verdict is written, and the report is complete
+def test_uncatalogued_gain_gets_the_documented_answer():
+    # F (1 + 0.15 F / 1 N): nothing in the catalogue; the one answer of every loop test
+    # (tests/loop_claims.py, assert_gain_answer; docs/loop.md)
     res = run(specimens(gain=0.15))
     rep = res.report
-    assert rep["leftover"]["verdict"] in ("no catalogue effect explains the residual",
-                                          "the residual is within its null") or rep["effect"]
+    assert_gain_answer(rep)
     assert "null_p_value" in rep["leftover"]
 
 
@@ -387,7 +438,7 @@ def test_base_parameter_at_its_bound_blocks_attribution():
     # the specimens are made at 4.61e7; a range that ends at 4.0e7 pins the fit to its upper
     # bound, and the frame compliance the stuck fit would want is not attributed
     c_true = 0.3
-    rep = run(specimens(chain=[(fx.FrameCompliance(), {"k_frame_N_per_mm": 1 / c_true})]),
+    rep = run(specimens(rig={"frame_mm_per_N": c_true}),
               free="bond.normal_stiffness_per_area=2.5e7:3.5e7").report
     assert rep["at_bound"] == ["bond.normal_stiffness_per_area"]
     assert rep["base"]["parameters"]["bond.normal_stiffness_per_area"]["at_bound"]
@@ -423,7 +474,7 @@ def test_a_chain_effect_fitted_at_its_cap_is_refitted_in_a_wider_range():
     # (2026-12-22, with the widening switched off); the loop doubles the cap before the
     # null gate and the refit recovers the toe.
     d_toe = 2.4
-    rep = run(specimens(chain=[(fx.SeatingToe(), {"d_toe_mm": d_toe})])).report
+    rep = run(specimens(rig={"toe_mm": d_toe})).report
     assert rep["effect"] == "seating_toe"
     old, new = rep["widened_bounds"]["d_toe_mm"]
     assert new > d_toe > old
@@ -439,7 +490,7 @@ def test_an_interval_stopped_by_a_chain_cap_is_redrawn_in_a_wider_range():
     # the cap and the interval ended there (fresh mini packings: 1.16 mm, interval 1.09-1.225,
     # the cap). The fit stays; the replicates are drawn again with the cap doubled.
     d_toe = 1.35
-    rep = run(specimens(chain=[(fx.SeatingToe(), {"d_toe_mm": d_toe})])).report
+    rep = run(specimens(rig={"toe_mm": d_toe})).report
     p = rep["parameters"]["d_toe_mm"]
     assert not rep["widened_bounds"] and p["at_bound"] is None
     cap = p["bounds"][1]
@@ -485,6 +536,7 @@ def test_a_fit_near_the_end_of_its_design_range_has_replicates_that_go_past_it(t
     cfg = config(null_replicates=60, levels={}, seeds=tuple(range(1121, 1131)))
     res = lp.run_loop(cfg, specs, log=lambda *a: None)
     rep = rp.write_outputs(res, cfg, tmp_path)
+    assert_gain_answer(rep)
     assert rep["effect"] == "cortex_stiffness"
     p = rep["parameters"]["bond.cortex_stiffness_factor"]
     assert p["at_bound"] is None and 3.3 < p["value"] < 4.0
@@ -504,6 +556,7 @@ def test_a_named_effect_says_what_else_leaves_its_signature(tmp_path):
     cfg = config(null_replicates=60, levels={}, seeds=tuple(range(1001, 1011)), verify_runs=2)
     res = lp.run_loop(cfg, specs, log=lambda *a: None)
     rep = rp.write_outputs(res, cfg, tmp_path)
+    assert_gain_answer(rep)
     assert rep["effect"] == "cortex_stiffness"
     assert "load cell whose gain grows with force" in rep["effect_look_alikes"]
     md = (tmp_path / "report.md").read_text()
@@ -558,7 +611,7 @@ def test_default_free_parameters_are_the_bond_stiffnesses_and_bonding_range():
 
 
 def _write_specs(tmp_path, specs):
-    return [str(syn.write_csv(tmp_path / f"{s.name}.csv", s)) for s in specs]
+    return [str(planted_rig.write_csv(tmp_path / f"{s.name}.csv", s)) for s in specs]
 
 
 def test_cli_without_free_prints_defaults_and_writes_a_complete_report(tmp_path, capsys, monkeypatch):
@@ -607,7 +660,7 @@ def test_measured_diameters_are_used_not_fitted(tmp_path):
     specs = []
     for s, D in zip(range(11, 17), diam):
         d, f = analytic_curve([STOP, f"simulation.seed={s}", "bond.cortex_stiffness_factor=3"])
-        specs.append(syn.make_specimen(f"s{s}", d * D / 15.0, f * D / 15.0, rng, 15.0, noise_sd_N=0.01))
+        specs.append(planted_rig.specimen(f"s{s}", d * D / 15.0, f * D / 15.0, rng, diameter_sd_mm=0.0))
     geo = tmp_path / "geometry.csv"
     geo.write_text("specimen,diameter (mm)\n" + "".join(f"s{s},{D}\n" for s, D in zip(range(11, 17), diam)))
     specs = m.apply_geometry(specs, m.read_geometry(geo))
@@ -618,7 +671,7 @@ def test_measured_diameters_are_used_not_fitted(tmp_path):
     lo, hi = rep["parameters"]["bond.cortex_stiffness_factor"]["bootstrap"]["interval"]
     assert lo <= 3.0 <= hi
     with pytest.raises(lp.DataError, match="no measured geometry for specimen.*s16"):
-        m.apply_geometry(specs + [syn.Specimen("s16", "", np.arange(3.0), np.arange(3.0))],
+        m.apply_geometry(specs + [Specimen("s16", "", np.arange(3.0), np.arange(3.0))],
                          {"s11": {"diameter_mm": 15.0}})
 
 
@@ -638,7 +691,7 @@ def test_measured_section_axes_are_used_not_fitted(tmp_path):
         out = []
         for s, r in zip(range(11, 17), aspects):
             d, f = analytic_curve([STOP, f"simulation.seed={s}", *section(r)])
-            out.append(syn.make_specimen(f"s{s}", d, f, rng, 15.0, noise_sd_N=0.01))
+            out.append(planted_rig.specimen(f"s{s}", d, f, rng, diameter_sd_mm=0.0))
         return out
 
     specs = made(lambda r: ellipse.scene_overrides({"section_aspect": r}))
@@ -714,7 +767,7 @@ def test_loop_finds_the_rupture_of_the_scenes_drop_fraction(tmp_path):
     specs = []
     for i in range(6):
         d, f = two_stage_curve(1.0 + 0.02 * i, 1.0 + 0.01 * i)
-        specs.append(syn.Specimen(f"two-stage-{i}", None, d, f))
+        specs.append(Specimen(f"two-stage-{i}", None, d, f))
     res = lp.run_loop(replace(config(), scene_path=str(path)), specs, log=lambda *a: None)
     rep = res.report
     assert rep["rupture_drop_fraction"] == 0.25

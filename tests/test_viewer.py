@@ -315,6 +315,7 @@ def _share_of_colour(hsv: np.ndarray, rgb) -> float:
     return float(mask.mean())
 
 
+@pytest.mark.browser
 @pytest.mark.skipif(find_chromium() is None, reason="no Chromium; run .ci/install-browser.sh")
 def test_live_view_in_a_real_browser(live_viewer, tmp_path):
     from PIL import Image

@@ -20,31 +20,28 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT / "tests"))
 sys.path.insert(0, str(ROOT))
 
 import test_loop_analytic as t  # noqa: E402
-from tdem.loop import effects as fx  # noqa: E402
 from tdem.loop import loop as lp  # noqa: E402
 from tdem.loop import report as rp  # noqa: E402
 
 
 CASES = [
     ("nothing", dict(), None, None),
-    ("frame compliance 0.3 mm/N", dict(chain=[(fx.FrameCompliance(), {"k_frame_N_per_mm": 1 / 0.3})]),
+    ("frame compliance 0.3 mm/N", dict(rig={"frame_mm_per_N": 0.3}),
      "frame_compliance", ("compliance_mm_per_N", 0.3)),
-    ("frame compliance 0.15 mm/N", dict(chain=[(fx.FrameCompliance(), {"k_frame_N_per_mm": 1 / 0.15})]),
+    ("frame compliance 0.15 mm/N", dict(rig={"frame_mm_per_N": 0.15}),
      "frame_compliance", ("compliance_mm_per_N", 0.15)),
-    ("seating toe 0.4 mm", dict(chain=[(fx.SeatingToe(), {"d_toe_mm": 0.4})]), "seating_toe", ("d_toe_mm", 0.4)),
+    ("seating toe 0.4 mm", dict(rig={"toe_mm": 0.4}), "seating_toe", ("d_toe_mm", 0.4)),
     ("cortex stiffness x 3", dict(planted=["bond.cortex_stiffness_factor=3"]), "cortex_stiffness",
      ("bond.cortex_stiffness_factor", 3.0)),
     ("strength scatter 0.3", dict(planted=["bond.strength_scatter=0.3"]), "strength_scatter",
      ("bond.strength_scatter", 0.3)),
-    ("frame 0.3 mm/N + toe 0.3 mm", dict(chain=[(fx.FrameCompliance(), {"k_frame_N_per_mm": 1 / 0.3}),
-                                               (fx.SeatingToe(), {"d_toe_mm": 0.3})]), None, None),
+    ("frame 0.3 mm/N + toe 0.3 mm", dict(rig={"frame_mm_per_N": 0.3, "toe_mm": 0.3}), None, None),
     ("load-cell gain F (1 + 0.15 F / 1 N) (not in the catalogue)", dict(gain=0.15), None, None),
 ]
 
@@ -71,6 +68,16 @@ def run(specs, B, k=0):
     cfg = t.config(null_replicates=B, levels=OPTIONS["levels"], seeds=seeds, alpha=OPTIONS["alpha"],
                    level_seeds=OPTIONS["level_seeds"], **more)
     return lp.run_loop(cfg, specs, log=lambda *a: None).report
+
+
+def clopper_pearson(k, n, level=0.95):
+    """Exact binomial interval of a rate k / n (Clopper-Pearson)."""
+    from scipy.stats import beta
+
+    a = 1 - level
+    lo = beta.ppf(a / 2, k, n - k + 1) if k > 0 else 0.0
+    hi = beta.ppf(1 - a / 2, k + 1, n - k) if k < n else 1.0
+    return float(lo), float(hi)
 
 
 def describe(rep):
@@ -144,8 +151,10 @@ def main():
         if label == "nothing":
             tally = f"nothing added in {named} of {n}" + (f"; added: {', '.join(false)}" if false else "")
         elif truth:
+            lo, hi = clopper_pearson(stated, n)
             tally = (f"{named} of {n} named, {stated} of {named} stated intervals cover {truth[1]:g} "
-                     f"({covered} of {named} bootstrap intervals); the allowed sizes cover it in {ranged} of {n}")
+                     f"({covered} of {named} bootstrap intervals); the allowed sizes cover it in {ranged} of {n}; "
+                     f"named and covered in {stated} of {n} ({100 * stated / n:.0f} %, 95 % CI {100 * lo:.0f}-{100 * hi:.0f} %)")
         elif n > 1:
             tally = "; ".join(f"{v} of {n}: {k}" for k, v in sorted(verdicts.items(), key=lambda kv: -kv[1]))
         else:

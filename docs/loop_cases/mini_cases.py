@@ -13,7 +13,6 @@ alone, and beside the effect the loop added).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -23,26 +22,24 @@ sys.path.insert(0, str(ROOT / "tests"))
 sys.path.insert(0, str(ROOT))
 
 import test_loop as t  # noqa: E402
-from tdem.loop import effects as fx  # noqa: E402
 from tdem.loop import loop as lp  # noqa: E402
 from tdem.loop import report as rp  # noqa: E402
 
 CASES = [
-    ("nothing", "none", (), None, {}),
-    (f"seating toe {t.PLANTED_TOE_MM:g} mm", "none", [(fx.SeatingToe(), {"d_toe_mm": t.PLANTED_TOE_MM})],
+    ("nothing", "none", {}, None, {}),
+    (f"seating toe {t.PLANTED_TOE_MM:g} mm", "none", {"toe_mm": t.PLANTED_TOE_MM},
      ("seating_toe", "d_toe_mm", t.PLANTED_TOE_MM), {}),
-    ("frame compliance 0.5 mm/N", "none", [(fx.FrameCompliance(), {"k_frame_N_per_mm": 2.0})],
+    ("frame compliance 0.5 mm/N", "none", {"frame_mm_per_N": 0.5},
      ("frame_compliance", "compliance_mm_per_N", 0.5), {}),
-    ("cortex stiffness x 3, measured diameters given", "cortex_stiffness", (),
+    ("cortex stiffness x 3, measured diameters given", "cortex_stiffness", {},
      ("cortex_stiffness", "bond.cortex_stiffness_factor", 3.0), {"give_diameter": True}),
-    ("strength scatter 0.45", "strength_scatter", (), ("strength_scatter", "bond.strength_scatter", 0.45), {}),
-    ("frame 0.3 mm/N + toe 0.3 mm", "none", [(fx.FrameCompliance(), {"k_frame_N_per_mm": 1 / 0.3}),
-                                             (fx.SeatingToe(), {"d_toe_mm": 0.3})], None, {}),
+    ("strength scatter 0.45", "strength_scatter", {}, ("strength_scatter", "bond.strength_scatter", 0.45), {}),
+    ("frame 0.3 mm/N + toe 0.3 mm", "none", {"frame_mm_per_N": 0.3, "toe_mm": 0.3}, None, {}),
     (f"frame 0.3 mm/N + toe {t.PLANTED_TOE_MM:g} mm", "none",
-     [(fx.SeatingToe(), {"d_toe_mm": t.PLANTED_TOE_MM}), (fx.FrameCompliance(), {"k_frame_N_per_mm": 1 / 0.3})],
+     {"toe_mm": t.PLANTED_TOE_MM, "frame_mm_per_N": 0.3},
      None, {}),
-    ("load-cell gain F (1 + 0.15 F / 1 N), not in the catalogue", "none", (), None, {"gain": 0.15}),
-    ("cortex stiffness x 3, measured diameters given, base range 4.0e7-6.4e7 N/m^3", "cortex_stiffness", (),
+    ("load-cell gain F (1 + 0.15 F / 1 N), not in the catalogue", "none", {}, None, {"gain": 0.15}),
+    ("cortex stiffness x 3, measured diameters given, base range 4.0e7-6.4e7 N/m^3", "cortex_stiffness", {},
      ("cortex_stiffness", "bond.cortex_stiffness_factor", 3.0),
      {"give_diameter": True, "free": "bond.normal_stiffness_per_area=4.0e7:6.4e7"}),
 ]
@@ -73,11 +70,10 @@ def _allowed(rep, name, truth) -> str:
     return out
 
 
-def _specimens(cache, planted, chain, rng, give_diameter=False, gain=None):
-    specs = t._specimens(cache, planted=planted, chain=list(chain), rng_seed=rng, give_diameter=give_diameter)
-    if gain is not None:   # a load cell that reads F (1 + gain F / 1 N)
-        specs = [dataclasses.replace(sp, force_N=sp.force_N * (1 + gain * sp.force_N)) for sp in specs]
-    return specs
+def _specimens(cache, planted, rig, rng, give_diameter=False, gain=None):
+    # the tests' rig (tests/planted.py); gain: a load cell that reads F (1 + gain F / 1 N)
+    return t._specimens(t.Draw(cache), planted=planted, rig=dict(rig), rng_seed=rng, give_diameter=give_diameter,
+                        gain=gain or 0.0)
 
 
 def main():
@@ -92,14 +88,14 @@ def main():
     print("| planted | rng | named | size, 95 % interval | covers | residual after |" + (" allowed sizes |" if a.sizes else ""))
     print("| --- | --- | --- | --- | --- | --- |" + (" --- |" if a.sizes else ""))
     t0 = time.perf_counter()
-    for label, planted, chain, truth, extra in CASES:
+    for label, planted, rig, truth, extra in CASES:
         if a.only not in label:
             continue
         for r in [int(x) for x in a.rng.split(",")]:
             spec_kw = {k: v for k, v in extra.items() if k != "free"}
             cfg_kw = {"free": extra["free"]} if "free" in extra else {}
-            specs = _specimens(a.cache, planted, chain, r, **spec_kw)
-            cfg = t._config(a.cache, null_replicates=a.replicates, verify_runs=0, **cfg_kw)
+            specs = _specimens(a.cache, planted, rig, r, **spec_kw)
+            cfg = t._config(t.Draw(a.cache), null_replicates=a.replicates, verify_runs=0, **cfg_kw)
             rep = lp.run_loop(cfg, specs, log=lambda *x: None).report
             size, cov = "-", "-"
             if rep["effect"]:

@@ -27,7 +27,6 @@ sys.path.insert(0, str(ROOT / "tests"))
 sys.path.insert(0, str(ROOT))
 
 import test_loop as t  # noqa: E402
-from tdem.loop import effects as fx  # noqa: E402
 from tdem.loop import loop as lp  # noqa: E402
 from tdem.loop.curves import contact_zeroed  # noqa: E402
 from tdem.loop.fit import Objective  # noqa: E402
@@ -43,25 +42,25 @@ def _sets(seeds, extra=()):
     return [[t.STOP, f"simulation.seed={s}", *extra] for s in seeds]
 
 
-def _specimens(cache, seeds, rng, chain=(), extra=(), give_diameter=False):
-    return t.specimens_from(cache.simulate(t.SCENE, _sets(seeds, extra)), "s", chain, rng,
+def _specimens(cache, seeds, rng, rig=None, extra=(), give_diameter=False):
+    return t.specimens_from(cache.simulate(t.SCENE, _sets(seeds, extra)), "s", rig, rng,
                             give_diameter=give_diameter)
 
 
 def pair(cache, counts, rngs, centre_seeds=None):
-    chain = [(fx.SeatingToe(), {"d_toe_mm": t.PLANTED_TOE_MM}), (fx.FrameCompliance(), {"k_frame_N_per_mm": 1 / 0.3})]
+    rig = {"toe_mm": t.PLANTED_TOE_MM, "frame_mm_per_N": 0.3}
     print("| fit specimens | centre seeds | packings | rng | named | second effect, mm/N (sd) | its gain / threshold |")
     print("| --- | --- | --- | --- | --- | --- | --- |")
     for n in counts:
         centre = centre_seeds or min(2 * n, CENTRE_CAP)
-        cfg = t._config(str(cache.folder), seeds=tuple(range(1, centre + 1)))
+        cfg = t._config(t.Draw(str(cache.folder)), seeds=tuple(range(1, centre + 1)))
         for first in (FIRST_SEED, FIRST_SEED + 10):
             seeds = range(first, first + n + 1)
             if seeds[-1] > FIRST_SEED + 20:
                 continue
             cache.simulate(t.SCENE, lp.design_runs(cfg) + _sets(seeds))
             for rng in rngs:
-                rep = lp.run_loop(cfg, _specimens(cache, seeds, rng, chain), log=lambda *a: None).report
+                rep = lp.run_loop(cfg, _specimens(cache, seeds, rng, rig), log=lambda *a: None).report
                 second, left = rep["second_effect"] or {}, rep["leftover"]
                 size = "-"
                 if second:
@@ -75,7 +74,7 @@ def pair(cache, counts, rngs, centre_seeds=None):
 
 def cortex(cache, n):
     seeds = range(FIRST_SEED, FIRST_SEED + n + 1)
-    cfg = t._config(str(cache.folder), free=f"{KN}=4.0e7:8.0e7", seeds=(1,))
+    cfg = t._config(t.Draw(str(cache.folder)), free=f"{KN}=4.0e7:8.0e7", seeds=(1,))
     specs = _specimens(cache, seeds, 5, extra=(f"{CORTEX}=3",), give_diameter=True)
     stop_mm, geo, drop = lp.loop_scene(cfg.scene_path, cfg.base_overrides)
     meas = lp.prepare_measured(cfg, specs, stop_mm, geo, drop, lambda *a: None)

@@ -27,11 +27,10 @@ ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT / "tests"))
 sys.path.insert(0, str(ROOT))
 
+import planted as planted_rig  # noqa: E402
 import test_loop as t  # noqa: E402
-from tdem.loop import effects as fx  # noqa: E402
 from tdem.loop import loop as lp  # noqa: E402
 from tdem.loop import report as rp  # noqa: E402
-from tdem.loop import synthetic as syn  # noqa: E402
 
 
 def _quiet(*a):
@@ -54,12 +53,12 @@ def _row(rep, d):
     return row
 
 
-def _cli_report(cache, chain, rng):
+def _cli_report(cache, rig, rng):
     from tdem.cli import main
 
     tmp = Path(tempfile.mkdtemp(prefix="toe_detection_"))
-    files = [str(syn.write_csv(tmp / f"toe{i}.csv", s))
-             for i, s in enumerate(t._specimens(cache, chain=chain, rng_seed=rng))]
+    files = [str(planted_rig.write_csv(tmp / f"toe{i}.csv", s))
+             for i, s in enumerate(t._specimens(t.Draw(cache), rig=rig, rng_seed=rng))]
     argv = ["loop", "--scene", t.SCENE, "--measured", *files, "--out", str(tmp / "out"), "--set", t.STOP,
             "--free", "bond.normal_stiffness_per_area=4.0e7:5.2e7",
             "--effects", "seating_toe,frame_compliance,cortex_stiffness",
@@ -87,19 +86,19 @@ def main():
     for r in [int(x) for x in a.rng.split(",")]:
         clean = None
         for d in [float(x) for x in a.toes.split(",")]:
-            chain = [(fx.SeatingToe(), {"d_toe_mm": d})]
+            rig = {"toe_mm": d}
             for mode in a.mode.split(","):
                 zero = "-"
                 if mode == "test":
-                    rep = lp.run_loop(t._config(a.cache), t._specimens(a.cache, chain=chain, rng_seed=r), log=_quiet).report
+                    rep = lp.run_loop(t._config(t.Draw(a.cache)), t._specimens(t.Draw(a.cache), rig=rig, rng_seed=r), log=_quiet).report
                     if clean is None:
-                        clean = lp.run_loop(t._config(a.cache), t._specimens(a.cache, rng_seed=r), log=_quiet).report
+                        clean = lp.run_loop(t._config(t.Draw(a.cache)), t._specimens(t.Draw(a.cache), rng_seed=r), log=_quiet).report
                     fit = clean["specimens"]["fit"]
                     c = np.array([clean["contact_zero_mm"][nm] for nm in fit])
                     z = np.array([rep["contact_zero_mm"][nm] for nm in fit])
                     zero = bool(np.all(z - c >= np.sqrt(2 * d * c) - c - 0.02))
                 else:
-                    rep = _cli_report(a.cache, chain, r)
+                    rep = _cli_report(a.cache, rig, r)
                 w = _row(rep, d)
                 print(f"| {mode} | {r} | {d:g} | {w['gain']:.1f} / {w['threshold']:.1f} | {w['p']:.3f} | "
                       f"{w['effect'] or 'nothing'} | {w['size']} | {w['covers']} | {w['within_20']} | {w['error_cut']} "
