@@ -302,6 +302,7 @@ def test_binomial_floor_is_the_stated_risk():
     k = binomial_floor(10, 0.95)
     assert k == 7 and binom.cdf(k - 1, 10, 0.95) < 0.01 <= binom.cdf(k, 10, 0.95)
     assert binomial_floor(10, 0.8) == 5      # P(X <= 4) = 0.64 %, P(X <= 5) = 3.3 %
+    assert binomial_floor(10, 0.7) == 3      # P(X <= 2) = 0.16 %, P(X <= 3) = 1.06 %
     assert binomial_floor(11, 0.95) == 8   # P(X <= 7) = 0.16 %, P(X <= 8) = 1.5 %
 
 
@@ -317,17 +318,22 @@ def _repeat(k, **kw):
     return run(specs, levels={}, seeds=tuple(s + 1000 + 20 * k for s in range(1, 7))).report
 
 
+# The rates are the ones measured out of sample (docs/loop.md, "What the loop tests claim":
+# datasets 100-139, 10 centre seeds, 60 replicates): none reaches the intervals' nominal 95 %
+# (issue 33, item 4, open). A repeat where the effect is not named counts as a miss.
 @pytest.mark.parametrize("effect, key, truth, plant, rate", [
-    # measured out of sample (docs/loop.md, datasets 100-139): named and covered in 32 of 40
-    # (80 %, 95 % CI 64-91 %): the frame's stated intervals do not hold their 95 % (issue 33)
+    # 32 of 40 (80 %, 95 % CI 64-91 %)
     ("frame_compliance", "compliance_mm_per_N", 0.3, {"rig": {"frame_mm_per_N": 0.3}}, 0.80),
-    ("cortex_stiffness", "bond.cortex_stiffness_factor", 3.0, {"planted": ["bond.cortex_stiffness_factor=3"]}, 0.95),
+    # 28 of 40 (70 %, 53-83 %); with 5 level seeds 17 of 20 (12 of the same 20 with 2)
+    ("cortex_stiffness", "bond.cortex_stiffness_factor", 3.0, {"planted": ["bond.cortex_stiffness_factor=3"]}, 0.70),
+    # 26 of 40 (65 %, 48-79 %)
+    ("strength_scatter", "bond.strength_scatter", 0.3, {"planted": ["bond.strength_scatter=0.3"]}, 0.65),
 ])
 def test_a_planted_effect_is_named_and_covered_at_its_rate(effect, key, truth, plant, rate):
     # The claim: a planted effect of this size is named and its stated interval holds the planted
-    # size in at least ``rate`` of independent repeats (a repeat where it is not named counts as
-    # a miss). Over 10 repeats a method with that rate names and covers fewer than
-    # binomial_floor(10, rate) (7 at 95 %, 5 at 80 %) with probability under 1 %.
+    # size in at least ``rate`` of independent repeats. Over 10 repeats a method with that rate
+    # names and covers fewer than binomial_floor(10, rate) (5 at 80 %, 3 at 70 % and 65 %) with
+    # probability under 1 %.
     hits, log = 0, []
     for k in RATE_DATASETS:
         rep = _repeat(k, **plant)
