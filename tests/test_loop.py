@@ -250,20 +250,26 @@ def test_surrogate_averages_paired_differences_over_level_seeds():
     assert np.allclose(sur.predict_runs({"k": 0.5}), [2.0 * grid, 2.2 * grid])
 
 
-def test_perturbed_surrogate_draws_each_level_within_the_standard_error_of_its_mean():
+def test_perturbed_surrogate_draws_each_level_as_a_t_about_its_mean():
     # three level seeds react to k = 1 by +1, +2 and +6 x grid: the response is their mean
-    # (+3 x grid) and its error the standard error of a mean of three, sd / sqrt(3) with
-    # sd the seeds' sample sd (ddof 1), here sqrt(7) x grid / sqrt(3); the reference stays 0
+    # (+3 x grid) and its standard error sd / sqrt(3), sd the seeds' sample sd (ddof 1), here
+    # sqrt(7) x grid / sqrt(3). Three seeds know that error to 2 degrees of freedom, so a draw
+    # is the mean plus a Student t with 2 of them times the standard error; the reference stays 0
+    from scipy.stats import t as student_t
+
     grid = np.linspace(0.1, 1.0, 10)
     rows = [("k", 0.0, (1.0,), None)]
     react = np.array([1.0, 2.0, 6.0])
     curves = [(grid, grid)] * 3 + [(grid, (1.0 + r) * grid) for r in react]
     sur = build_surrogate(grid, curves, 3, rows, level_seeds=3)
     rng = np.random.default_rng(0)
-    draws = np.array([sur.perturbed(rng).predict({"k": 1.0}) for _ in range(4000)])
+    draws = np.array([sur.perturbed(rng).predict({"k": 1.0}) for _ in range(8000)])
     se = react.std(ddof=1) / np.sqrt(3) * grid
-    assert np.allclose(draws.mean(0), sur.predict({"k": 1.0}), atol=4 * se.max() / np.sqrt(4000))
-    assert np.allclose(draws.std(0), se, rtol=0.05)
+    z = (draws - sur.predict({"k": 1.0})) / se          # the same t at every grid point
+    assert np.allclose(z, z[:, :1], atol=1e-9)
+    q = np.quantile(z[:, 0], [0.1, 0.25, 0.5, 0.75, 0.9])
+    # the t_2 quantiles -1.886, -0.816, 0, 0.816, 1.886; 8000 draws know them to about 0.05
+    np.testing.assert_allclose(q, student_t.ppf([0.1, 0.25, 0.5, 0.75, 0.9], 2), atol=0.08)
     assert np.allclose(sur.perturbed(rng).predict({"k": 0.0}), sur.centre)
     # one level seed: no estimate of the error, the response is left as it is
     one = build_surrogate(grid, curves[:4], 3, rows, level_seeds=1)
@@ -403,6 +409,9 @@ def test_planted_cortex_stiffness_with_measured_diameters(sims):
     assert_not_confidently_wrong(rep, {"bond.cortex_stiffness_factor": 3.0})
     if rep["withheld"] and "still sit at a bound" in rep["withheld"]:
         assert rep["at_bound_with_effect"] and "widen --free and run again (e.g. --free " in rep["withheld"]
+    if rep["trading_effects"]:   # two effects inside the specimen explain the same curves: neither named
+        assert rep["effect"] is None and "they trade" in rep["withheld"]
+        assert "**They trade**" in rp.markdown(rep)
 
 
 @pytest.mark.parametrize("report", [_cortex_report, _widened_cortex_report], ids=["range", "widened"])

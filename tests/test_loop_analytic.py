@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 
 import planted as planted_rig
-from loop_claims import assert_gain_answer
+from loop_claims import assert_gain_answer, assert_not_confidently_wrong
 from tdem.measure.measured import Specimen
 
 from tdem import io as tio
@@ -302,7 +302,8 @@ def test_binomial_floor_is_the_stated_risk():
     k = binomial_floor(10, 0.95)
     assert k == 7 and binom.cdf(k - 1, 10, 0.95) < 0.01 <= binom.cdf(k, 10, 0.95)
     assert binomial_floor(10, 0.8) == 5      # P(X <= 4) = 0.64 %, P(X <= 5) = 3.3 %
-    assert binomial_floor(10, 0.7) == 3      # P(X <= 2) = 0.16 %, P(X <= 3) = 1.06 %
+    assert binomial_floor(10, 0.75) == 4     # P(X <= 3) = 0.35 %, P(X <= 4) = 2.0 %
+    assert binomial_floor(10, 0.85) == 6     # P(X <= 5) = 0.99 %, P(X <= 6) = 5.0 %
     assert binomial_floor(11, 0.95) == 8   # P(X <= 7) = 0.16 %, P(X <= 8) = 1.5 %
 
 
@@ -318,21 +319,22 @@ def _repeat(k, **kw):
     return run(specs, levels={}, seeds=tuple(s + 1000 + 20 * k for s in range(1, 7))).report
 
 
-# The rates are the ones measured out of sample (docs/loop.md, "What the loop tests claim":
-# datasets 100-139, 10 centre seeds, 60 replicates): none reaches the intervals' nominal 95 %
-# (issue 33, item 4, open). A repeat where the effect is not named counts as a miss.
+# The rates are the ones measured out of sample (docs/loop.md, "Coverage out of sample":
+# datasets 100-139, 10 centre seeds, 60 replicates, the level responses drawn as a t): none
+# reaches the intervals' nominal 95 % (issue 33, item 4, open). A repeat where the effect is not
+# named counts as a miss.
 @pytest.mark.parametrize("effect, key, truth, plant, rate", [
     # 32 of 40 (80 %, 95 % CI 64-91 %)
     ("frame_compliance", "compliance_mm_per_N", 0.3, {"rig": {"frame_mm_per_N": 0.3}}, 0.80),
-    # 28 of 40 (70 %, 53-83 %); with 5 level seeds 17 of 20 (12 of the same 20 with 2)
-    ("cortex_stiffness", "bond.cortex_stiffness_factor", 3.0, {"planted": ["bond.cortex_stiffness_factor=3"]}, 0.70),
-    # 26 of 40 (65 %, 48-79 %)
-    ("strength_scatter", "bond.strength_scatter", 0.3, {"planted": ["bond.strength_scatter=0.3"]}, 0.65),
+    # 30 of 40 (75 %, 59-87 %); 28 with the level responses drawn as a normal
+    ("cortex_stiffness", "bond.cortex_stiffness_factor", 3.0, {"planted": ["bond.cortex_stiffness_factor=3"]}, 0.75),
+    # 34 of 40 (85 %, 70-94 %); 26 with the level responses drawn as a normal
+    ("strength_scatter", "bond.strength_scatter", 0.3, {"planted": ["bond.strength_scatter=0.3"]}, 0.85),
 ])
 def test_a_planted_effect_is_named_and_covered_at_its_rate(effect, key, truth, plant, rate):
     # The claim: a planted effect of this size is named and its stated interval holds the planted
     # size in at least ``rate`` of independent repeats. Over 10 repeats a method with that rate
-    # names and covers fewer than binomial_floor(10, rate) (5 at 80 %, 3 at 70 % and 65 %) with
+    # names and covers fewer than binomial_floor(10, rate) (5 at 80 %, 4 at 75 %, 6 at 85 %) with
     # probability under 1 %.
     hits, log = 0, []
     for k in RATE_DATASETS:
@@ -383,26 +385,32 @@ def test_planted_cortex_stiffness_is_named():
     assert rep["effect"] == "cortex_stiffness"
     p = rep["parameters"]["bond.cortex_stiffness_factor"]
     lo, hi = p["bootstrap"]["interval"]
-    # the surrogate is linear between the levels 1 and 4 while the response is quadratic in
-    # displacement only: the planted 3 lies inside the interval
-    assert lo <= 3.0 <= hi, (p["value"], lo, hi)
-    # an in-specimen effect's bootstrap interval holds its level (docs/loop.md): it is the one stated
+    # whether it covers the planted 3 is a rate (test_a_planted_effect_is_named_and_covered_at_its_rate);
+    # on every draw it is not confidently wrong
+    assert_not_confidently_wrong(rep, {"bond.cortex_stiffness_factor": 3.0})
+    # an in-specimen effect's stated interval is its bootstrap's
     assert p["interval"] == {"range": [lo, hi], "source": "bootstrap", "level": 0.95}
     md = rp.markdown(rep)
-    assert f"| {lo:.4g} - {hi:.4g} | bootstrap, 95 % |" in md and "is the sizes the curves allow" not in md
+    assert f"| {rp.interval_text([lo, hi])} | bootstrap, 95 % |" in md and "is the sizes the curves allow" not in md
 
 
-def test_planted_strength_scatter_leaves_no_second_effect_with_the_catalogues_levels():
+def test_planted_strength_scatter_rarely_leaves_a_false_second_effect_with_the_catalogues_levels():
     # docs/loop.md's one false second effect (frame compliance after strength scatter, packings
     # 11-16, draw 100): with one design level (0.6) the surrogate is linear in the scatter, the
     # rupture's shift with it is not, and the leftover of that misfit passed for a second effect.
-    # The catalogue's levels (0.3, 0.6) bend the surrogate: the residual is within its null
-    rep = run(specimens(planted=["bond.strength_scatter=0.3"], rng_seed=100),
-              levels={"bond.cortex_stiffness_factor": (4.0,)}).report
-    assert rep["effect"] == "strength_scatter"
-    assert rep["second_effect"] is None, rep["leftover"]
-    lo, hi = rep["parameters"]["bond.strength_scatter"]["bootstrap"]["interval"]
-    assert lo <= 0.3 <= hi, (lo, hi)
+    # The catalogue's levels (0.3, 0.6) bend the surrogate. The claim, over 10 independent
+    # repeats (datasets 200-209): a second effect is added where strength scatter alone is in
+    # the specimens at most at the leftover test's level, alpha = 0.05; more than 3 of 10 has
+    # probability 0.1 % for a test that holds its level (on draw 100 the leftover's p is now
+    # 0.049, a coin at the level, where with one level it was far below).
+    second = []
+    for k in RATE_DATASETS:
+        specs = specimens(planted=["bond.strength_scatter=0.3"], seeds=range(11 + 6 * k, 17 + 6 * k), rng_seed=100 + k)
+        rep = run(specs, levels={"bond.cortex_stiffness_factor": (4.0,)},
+                  seeds=tuple(s + 1000 + 20 * k for s in range(1, 7))).report
+        if rep["second_effect"]:
+            second.append((k, rep["second_effect"]["name"]))
+    assert len(second) <= 3, second
 
 
 def test_a_second_effect_the_held_out_specimens_do_not_prefer_is_not_added():
@@ -427,6 +435,51 @@ def test_a_second_effect_the_held_out_specimens_do_not_prefer_is_not_added():
     assert second is None
     assert leftover["verdict"] == gate.NOT_EXPLAINED
     assert "held-out specimens do not prefer it" in leftover["second_rejected"]
+
+
+def test_two_effects_inside_the_specimen_with_comparable_support_trade_and_neither_is_named():
+    # issue 33: a 3x stiffer cortex was named cortex_strength (3.0) on data made outside the
+    # project, where cortex stiffness 2.5-3.5 fitted as well. Within 2 AIC units two effects
+    # inside the specimen explain the same curves: the loop names neither and says they trade
+    from tdem.loop import gate
+
+    class Cand:
+        def __init__(self, name, kind):
+            self.name, self.kind = name, kind
+
+    class Fit:
+        values, at_bound = {}, ()
+
+    def row(name, aic, cv):
+        return {"name": name, "significant": True, "aic": aic, "cv_chi2": cv, "holdout_chi2": cv}
+
+    cands = [Cand("cortex_stiffness", "specimen"), Cand("cortex_strength", "specimen"),
+             Cand("frame_compliance", "chain")]
+    fits = {c.name: Fit() for c in cands}
+    logs = []
+    tie = gate.choose_winner([row("cortex_strength", 10.0, 5.0), row("cortex_stiffness", 11.5, 6.0)],
+                             cands, fits, [], [], True, logs.append)
+    assert tie.winner is None and tie.trading == ["cortex_strength", "cortex_stiffness"]
+    assert "explain the same curves" in tie.withheld and "they trade" in tie.withheld
+    # 2 AIC units or more apart: the better supported one is named
+    apart = gate.choose_winner([row("cortex_strength", 10.0, 5.0), row("cortex_stiffness", 12.5, 6.0)],
+                               cands, fits, [], [], True, logs.append)
+    assert apart.winner.name == "cortex_strength" and apart.trading == []
+    # a measuring-chain effect tied with one inside the specimen: the held-out specimens decide
+    mixed = gate.choose_winner([row("cortex_stiffness", 10.0, 6.0), row("frame_compliance", 11.0, 5.0)],
+                               cands, fits, [], [], True, logs.append)
+    assert mixed.winner.name == "frame_compliance" and mixed.tied == ["cortex_stiffness"] and mixed.trading == []
+    # the report gives each trading effect's allowed sizes
+    sr = {"parameter": "bond.cortex_strength_factor", "range": [2.2, 3.4], "open_above": False, "open_below": False, "unit": "-",
+          "includes_absent": False, "trades_with": []}
+    rep = {"effect": None, "withheld": tie.withheld, "trading_effects": tie.trading,
+           "candidates": [{"name": "cortex_strength", "size_range": sr},
+                          {"name": "cortex_stiffness", "size_range": {**sr, "parameter": "bond.cortex_stiffness_factor",
+                                                                      "range": [2.5, 3.5]}}]}
+    text = "\n".join(rp._md_result(rep))
+    assert "**They trade**" in text
+    assert "cortex_strength (bond.cortex_strength_factor 2.2 to 3.4)" in text, text
+    assert "cortex_stiffness (bond.cortex_stiffness_factor 2.5 to 3.5)" in text
 
 
 def test_uncatalogued_gain_gets_the_documented_answer():
@@ -674,8 +727,7 @@ def test_measured_diameters_are_used_not_fitted(tmp_path):
     assert rep["measured_diameters_mm"]["s12"] == 15.35
     assert "diameter_scaling" not in {c["name"] for c in rep["candidates"]}
     assert rep["effect"] == "cortex_stiffness"
-    lo, hi = rep["parameters"]["bond.cortex_stiffness_factor"]["bootstrap"]["interval"]
-    assert lo <= 3.0 <= hi
+    assert_not_confidently_wrong(rep, {"bond.cortex_stiffness_factor": 3.0})
     with pytest.raises(lp.DataError, match="no measured geometry for specimen.*s16"):
         m.apply_geometry(specs + [Specimen("s16", "", np.arange(3.0), np.arange(3.0))],
                          {"s11": {"diameter_mm": 15.0}})

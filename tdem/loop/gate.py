@@ -7,7 +7,7 @@ residual is structured, and give each fitted parameter its interval.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
@@ -513,6 +513,7 @@ class Choice:
     winner: Optional[cat.Candidate]
     tied: List[str]
     withheld: Optional[str]
+    trading: List[str] = field(default_factory=list)   # effects inside the specimen that explain the same curves
 
 
 def choose_winner(results: Sequence[dict], cands: Sequence[cat.Candidate], fits: Mapping[str, Fit],
@@ -530,6 +531,21 @@ def choose_winner(results: Sequence[dict], cands: Sequence[cat.Candidate], fits:
         best = min(tied, key=lambda r: r[judge])
     winner = next(c for c in cands if c.name == best["name"])
     tied = [r["name"] for r in tied if r["name"] != best["name"]]
+    # Two effects inside the specimen with comparable support explain the same curves: which
+    # is in the specimens these curves cannot say (a 3x stiffer cortex was named cortex_strength
+    # 3.0 on data made outside the project, issue 33), so neither is named; each keeps its
+    # allowed sizes, and a test that loads the specimen otherwise (bending) can separate them.
+    # A measuring-chain effect tied with one inside the specimen is left to the held-out
+    # specimens as before: the rig can be measured on its own.
+    kind = {c.name: c.kind for c in cands}
+    trading = [n for n in tied if kind.get(n) == cat.KIND_SPECIMEN]
+    if winner.kind == cat.KIND_SPECIMEN and trading:
+        withheld = (f"{winner.name} and {', '.join(trading)} explain the same curves (within {AIC_TIE:g} AIC "
+                    f"units, both inside the specimen): they trade, and these curves cannot tell which is in the "
+                    f"specimens; see the sizes each allows (a second loading test, such as three-point bending, "
+                    f"loads them differently)")
+        log(f"not added: {withheld}")
+        return Choice(None, tied, withheld, trading=[winner.name, *trading])
     # A base fit pinned to a bound is what a missing effect does (a toe softens it); the
     # effect explains it when its refit brings the base parameters inside their range.
     # If the refit is pinned too, the effect may stand in for the missing range instead.

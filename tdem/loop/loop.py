@@ -578,6 +578,7 @@ def _curve_report(cfg: LoopConfig, meas: MeasuredSet, des: Design, bs: BaseStage
         "effect_signature": winner.signature if winner else None,
         "effect_look_alikes": (winner.look_alikes or None) if winner else None,
         "comparable_candidates": choice.tied,
+        "trading_effects": choice.trading,
         "parameters": _effect_parameters(cfg, winner, results, left),
         "refit_base_parameters": {p.name: final.values[p.name] for p in des.base} if final else None,
         "error_before": _errors_pair(base_fit, meas, drop),

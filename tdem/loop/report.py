@@ -206,7 +206,7 @@ def _md_geometry(rep: dict) -> List[str]:
 
 def _md_result(rep: dict) -> List[str]:
     if rep.get("withheld") and not rep["effect"]:
-        return ["## Result: no effect added", "", f"Not added: {rep['withheld']}.", ""]
+        return ["## Result: no effect added", "", f"Not added: {rep['withheld']}.", "", *_md_trading(rep)]
     if not rep["effect"]:
         return ["## Result: no effect added", "",
                 "No candidate improved the fit by more than the null allows (the improvement must beat "
@@ -251,6 +251,17 @@ def _md_chain_range(rep: dict) -> List[str]:
                   f"compliance in 24 of 29 at 95 %; their replicates spread less than the fits do), the allowed "
                   f"sizes at about their level (28 of 30; docs/loop.md, \"Coverage of the intervals\")."]
     return lines
+
+
+def _md_trading(rep: dict) -> List[str]:
+    """Effects inside the specimen that explain the same curves, each with the sizes it allows."""
+    names = rep.get("trading_effects") or []
+    rows = [c for c in rep.get("candidates", ()) if c["name"] in names and c.get("size_range")]
+    if not rows:
+        return []
+    items = [f"{c['name']} ({c['size_range']['parameter']} {size_range_span(c['size_range'])})" for c in rows]
+    return ["**They trade**: each of these explains the curves at the sizes in brackets: " + "; ".join(items)
+            + ".", ""]
 
 
 def _md_not_excluded(rep: dict) -> List[str]:

@@ -66,12 +66,20 @@ class ParamResponse:
     def perturbed(self, rng: np.random.Generator) -> "ParamResponse":
         """A draw of this response within its own error: each level's mean difference plus a
         random combination of its seeds' deviations with the mean's covariance, sum_i w_i e_i,
-        w_i ~ N(0, 1 / (m (m - 1))). The deviations keep their shape along the curve (a
-        packing that breaks early moves the whole post-peak part of its difference)."""
+        w_i ~ N(0, 1 / (m (m - 1))), times a scale drawn per level, sqrt(nu / chi2_nu) with
+        nu = m - 1. The deviations keep their shape along the curve (a packing that breaks
+        early moves the whole post-peak part of its difference).
+
+        Why the scale: m seeds estimate the mean's error with m - 1 degrees of freedom, and the
+        error itself is a t with m - 1 of them, not a normal of the estimated size. Drawn as a
+        normal, a 95 % interval held the planted cortex factor of the analytic stand-in in 28 of
+        40 independent repeats with 2 level seeds (P(|t_1| < 1.96) = 0.70) and 17 of 20 with 5
+        (docs/loop.md, "Coverage out of sample")."""
         if self.deviations is None:
             return self
         n, m, _ = self.deviations.shape
         w = rng.standard_normal((n, m)) / np.sqrt(m * (m - 1))
+        w *= np.sqrt((m - 1) / rng.chisquare(m - 1, size=(n, 1)))
         return replace(self, deltas=self.deltas + np.einsum("nm,nmg->ng", w, self.deviations))
 
     def delta(self, x: float) -> np.ndarray:
