@@ -117,9 +117,11 @@ def packing_case(n_target: int, threads: int, workers: int):
 # ----------------------------------------------------------------- tdem side
 def tdem_worker(args) -> int:
     """Run tdem in this process with args.threads threads; write curve and timing (and the specimen)."""
+    from tdem.engine.engine import claim_machine
     from tdem.engine.simulation import Simulation
     from tdem.scene import load_scene
 
+    claim_machine()   # one run alone on the machine, as `tdem run` is: the scene's defaults include the split
     overrides = COMPARE_OVERRIDES + [f"simulation.threads={args.worker_threads}", 'simulation.backend="cpu"']
     overrides += args.set or []
     if args.split_run and args.worker_threads > 1:
@@ -153,6 +155,7 @@ def tdem_worker(args) -> int:
     cpu_s = time.process_time() - c0
     result = {
         "threads": int(args.worker_threads),
+        "kernel": sim.engine.kernel,   # "workers": the run split between the threads (automatic or asked)
         "threads_used": common.taichi_threads(),
         "n_particles": sim.n_particles,
         "n_bonds": sim.n_bonds,
@@ -343,8 +346,12 @@ run {steps}
 
 
 def run_lammps(work: Path, ranks: int, timeout_s: float) -> dict:
-    lmp = shutil.which("lmp") or str(Path(sys.executable).parent / "lmp")
-    mpiexec = shutil.which("mpiexec") or str(Path(sys.executable).parent / "mpiexec")
+    # the lmp and the mpiexec of the same MPI: pip's lammps and mpich sit beside this Python (a
+    # system mpiexec, e.g. Open MPI brought by Debian's liggghts, refuses root and cannot start
+    # pip's MPICH build)
+    here = Path(sys.executable).parent
+    lmp = str(here / "lmp") if (here / "lmp").exists() else shutil.which("lmp")
+    mpiexec = str(here / "mpiexec") if (here / "mpiexec").exists() else shutil.which("mpiexec")
     env = dict(os.environ)
     lib = str(Path(sys.executable).resolve().parent.parent / "lib")
     venv_lib = str(Path(sys.executable).parent.parent / "lib")

@@ -53,7 +53,10 @@ def register(subparsers) -> None:
 
 
 def _cli_run(args) -> int:
+    from tdem.engine.engine import claim_machine
     from tdem.scene import load_scene
+
+    claim_machine()   # one run in this process: split it between idle cores (engine.SPLIT_FROM_PARTICLES)
 
     scene = load_scene(args.scene, args.overrides)
     summary = run_scene(scene, args.out, progress=not args.quiet, snapshots=args.snapshots, vtk=args.vtk)

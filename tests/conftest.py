@@ -12,6 +12,10 @@ from tdem.scene.schema import (Interaction, Material, ParticleBody, Scene, Simul
                                Wall)
 
 os.environ.setdefault("TDEM_CACHE_DIR", os.path.join(os.path.dirname(__file__), "..", ".tdem-cache"))
+# A `tdem run` the tests start would split itself between the cores when they look idle, and its
+# workers' barriers would then wait whenever the other pytest worker takes a core: the suite runs
+# without the automatic split (tests/test_machine_split.py checks it with the variable unset)
+os.environ.setdefault("TDEM_AUTO_SPLIT", "0")
 
 # Backend and precision of the scenes built here: the CPU in f64, unless a test process for
 # another runtime (tests/test_vulkan.py runs these checks on Vulkan in f32) sets them

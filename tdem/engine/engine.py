@@ -29,6 +29,44 @@ from tdem.errors import BackendError, SceneError, SimulationAborted
 # (packing, 1.1x) and on the paper stalk (27,995: 1.5x).
 SERIAL_BELOW_PARTICLES = 12_000
 
+# A single run that has the machine to itself (`tdem run`, `tdem view`, a benchmark's single run:
+# claim_machine) is split between the cores when its spheres are numbered along a space-filling
+# curve (simulation.particle_order = "spatial", as the shipped stalk scenes set it) and its scene
+# leaves simulation.cpu_workers (and serial_below_particles) unset, from this many particles on
+# (docs/benchmarks.md, section 0b). Never
+# in sweeps, ensembles or the loop, whose worker processes share the cores: a split run's workers
+# meet at spin barriers, which wait whenever another process holds one of their cores. The split
+# run computes the serial kernel's bits (tests/test_orss_compression.py), so it changes no result.
+SPLIT_FROM_PARTICLES = 500
+AUTO_SPLIT_ENV = "TDEM_AUTO_SPLIT"   # "0": never split automatically (the test suite's two workers share the cores)
+_owns_machine = False
+
+
+def claim_machine(owns: bool = True) -> None:
+    """Say that this process is one run with the machine to itself (the CLI's run and view)."""
+    global _owns_machine
+    _owns_machine = bool(owns)
+
+
+def automatic_split_workers(model: Model, particles: int, replicas: int, threads: int) -> int:
+    """CPU workers to split a run between when its scene does not say (0: the automatic kernel)."""
+    if not _owns_machine or replicas != 1 or threads < 2 or particles < SPLIT_FROM_PARTICLES:
+        return 0
+    if os.environ.get(AUTO_SPLIT_ENV, "1") == "0":
+        return 0
+    if model.cpu_workers is not None or model.serial_below_particles is not None:
+        return 0
+    # the workers split the spheres by index: in the builder's numbering (a cortex ring, then a
+    # random pith) each worker's spheres lie all over the stalk, and the split coarse stalk ran
+    # 0.81x its one-thread speed; numbered along a space-filling curve, 1.89x (docs/benchmarks.md)
+    if (getattr(model.assembly, "info", None) or {}).get("particle_order") != "spatial":
+        return 0
+    from tdem.engine.runtime import busy_cores
+
+    if busy_cores() >= 0.5:      # another process holds a core: the barriers would wait on it
+        return 0
+    return min(threads, MAX_WORKERS)
+
 
 def use_serial_kernel(model: Model, replica_particles: int) -> bool:
     """Whether a CPU run takes the serial many-steps kernel (the two compute the same bits).
@@ -154,6 +192,8 @@ class Engine:
                 raise SceneError(f"{first.source}: simulation.cpu_workers = {first.cpu_workers} is more than the "
                                  f"{MAX_WORKERS} workers one run can be split between; use at most {MAX_WORKERS}")
             self.split_workers = int(first.cpu_workers)
+        elif on_cpu:
+            self.split_workers = automatic_split_workers(first, int(n.max()), self.R, self.threads)
         self.skin = SkinControl(self.models, enabled=all(model.adaptive_skin for model in self.models))
         self._launch(initialise, s)
 

@@ -58,7 +58,10 @@ def _sigterm_as_interrupt() -> None:
 
 
 def run_view(args) -> int:
+    from tdem.engine.engine import claim_machine
     from tdem.viewer import app
+
+    claim_machine()   # one live run in this process: split it between idle cores
 
     if not 0 <= args.port <= 65535:
         raise SceneError(f"--port {args.port}: a port is a number from 1 to 65535 (0 picks any free port)")
