@@ -71,9 +71,11 @@ def test_paper_stalk_has_the_papers_counts_and_steps_on_cpu():
     from tdem.specimen.stalk import MODE_LARGE, MODE_SMALL, build_stalk
 
     packing = build_stalk(scene.bodies[0], scene.simulation.seed)   # the shipped one: its size modes
-    np.testing.assert_array_equal(packing.radius, r)
-    assert 2 * np.mean(r[packing.mode == MODE_SMALL]) == pytest.approx(0.4e-3, rel=0.01)
-    assert 2 * np.mean(r[packing.mode == MODE_LARGE]) == pytest.approx(0.6e-3, rel=0.01)
+    # the scene numbers its spheres along a space-filling curve (particle_order = "spatial"): the
+    # same spheres as the builder's, in another order
+    np.testing.assert_array_equal(np.sort(packing.radius), np.sort(r))
+    assert 2 * np.mean(packing.radius[packing.mode == MODE_SMALL]) == pytest.approx(0.4e-3, rel=0.01)
+    assert 2 * np.mean(packing.radius[packing.mode == MODE_LARGE]) == pytest.approx(0.6e-3, rel=0.01)
     assert info["max_initial_overlap_ratio"] < 1e-4        # at rest: nothing presses when the bonds form
     b = sim.bonds()
     counts = bond_statistics(np.stack([b.i, b.j], axis=1), sim.n_particles, sim.assembly.region)
