@@ -96,7 +96,7 @@ COMPARE_OVERRIDES = [
 ]
 
 
-def packing_case(n_target: int, threads: int, workers: int):
+def packing_case(n_target: int, threads: int, workers: int, particle_order: str = "as_built"):
     """The no-bond packing case of benchmarks/run.py, as compared with LAMMPS GRANULAR.
 
     Built as a Scene in Python, as run.py does: its lattice is 1 % closer than a diameter,
@@ -109,7 +109,7 @@ def packing_case(n_target: int, threads: int, workers: int):
 
     scene = packing_scene(n_target, "cpu", threads)
     sim_cfg = dataclasses.replace(scene.simulation, gravity_m_per_s2=(0.0, 0.0, 0.0),
-                                  cpu_workers=workers if workers > 1 else None)
+                                  cpu_workers=workers if workers > 1 else None, particle_order=particle_order)
     interactions = tuple(dataclasses.replace(i, rolling_friction=0.0) for i in scene.interactions)
     return dataclasses.replace(scene, simulation=sim_cfg, interactions=interactions)
 
@@ -128,7 +128,8 @@ def tdem_worker(args) -> int:
         # one run split between the threads (stepper.steps_workers) instead of the automatic kernel
         overrides.append(f"simulation.cpu_workers={args.worker_threads}")
     if args.packing:
-        scene = packing_case(args.packing, args.worker_threads, args.worker_threads if args.split_run else 1)
+        scene = packing_case(args.packing, args.worker_threads, args.worker_threads if args.split_run else 1,
+                             args.packing_order)
     else:
         scene = load_scene(args.scene, overrides)
     t0 = time.perf_counter()
@@ -504,6 +505,8 @@ def main(argv=None) -> int:
     p.add_argument("--split-run", action="store_true",
                    help="on more than one thread, tdem splits the run between its threads (simulation.cpu_workers)")
     p.add_argument("--tdem-worker", dest="worker_threads", type=int, default=None, help=argparse.SUPPRESS)
+    p.add_argument("--packing-order", choices=("as_built", "spatial"), default="as_built",
+                   help="--packing: number the spheres as built (a lattice) or along a space-filling curve")
     p.add_argument("--export", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.packing and args.worker_threads is None and (args.scene or args.set or args.quick):
