@@ -180,6 +180,17 @@ def tdem_worker(args) -> int:
     return 0
 
 
+def run_tdem_worker(work: Path, threads: int, more: list, timeout_s: float) -> dict:
+    """:func:`tdem_worker` in a fresh process (one ti.init each, ``more``: its further options);
+    the timing and curve it wrote."""
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--tdem-worker", str(threads), "--workdir", str(work), *more]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s)
+    if proc.returncode != 0:
+        print(proc.stdout + proc.stderr, file=sys.stderr)
+        raise SystemExit(f"tdem worker with {threads} thread(s) failed")
+    return json.loads((work / f"tdem_{threads}.json").read_text())
+
+
 def _bottom_force(sim) -> float:
     """Force the particles exert on the bottom platen along its inward normal, pushing it out (N)."""
     k = next(i for i, w in enumerate(sim.scene.walls) if w.role != "loading")
@@ -539,21 +550,16 @@ def main(argv=None) -> int:
     }
 
     def run_tdem(threads: int, export: bool) -> dict:
-        cmd = [sys.executable, str(Path(__file__).resolve()), "--tdem-worker", str(threads), "--workdir", str(work),
-               "--scene", args.scene, "--steps", str(args.steps), "--sample", str(args.sample)]
+        more = ["--scene", args.scene, "--steps", str(args.steps), "--sample", str(args.sample)]
         if args.packing:
-            cmd += ["--packing", str(args.packing)]
+            more += ["--packing", str(args.packing), "--packing-order", args.packing_order]
         for s in args.set or []:
-            cmd += ["--set", s]
+            more += ["--set", s]
         if args.split_run:
-            cmd.append("--split-run")
+            more.append("--split-run")
         if export:
-            cmd.append("--export")
-        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=args.timeout)
-        if proc.returncode != 0:
-            print(proc.stdout + proc.stderr, file=sys.stderr)
-            raise SystemExit(f"tdem worker with {threads} thread(s) failed")
-        out = json.loads((work / f"tdem_{threads}.json").read_text())
+            more.append("--export")
+        out = run_tdem_worker(work, threads, more, args.timeout)
         print(f"[tdem {threads} thread(s)] {out['steps_per_s']:.1f} steps/s", file=sys.stderr)
         return out
 

@@ -14,14 +14,12 @@ root with OMPI_ALLOW_RUN_AS_ROOT, set here).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import re
 import shutil
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
@@ -138,16 +136,9 @@ def main(argv=None) -> int:
               "load_average_start": os.getloadavg()}
 
     def run_tdem(threads: int, export: bool) -> dict:
-        cmd = [sys.executable, str(Path(side.__file__).resolve()), "--tdem-worker", str(threads), "--workdir",
-               str(work), "--packing", str(args.packing), "--steps", str(args.steps), "--sample", str(args.sample),
-               "--packing-order", args.packing_order]
-        if export:
-            cmd.append("--export")
-        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=args.timeout)
-        if proc.returncode != 0:
-            print(proc.stdout + proc.stderr, file=sys.stderr)
-            raise SystemExit(f"tdem worker with {threads} thread(s) failed")
-        return json.loads((work / f"tdem_{threads}.json").read_text())
+        more = ["--packing", str(args.packing), "--steps", str(args.steps), "--sample", str(args.sample),
+                "--packing-order", args.packing_order] + (["--export"] if export else [])
+        return side.run_tdem_worker(work, threads, more, args.timeout)
 
     first = run_tdem(counts[0], export=True)
     spec = dict(np.load(work / "specimen.npz"))
