@@ -8,8 +8,6 @@ from tdem.loop import report as rp
 STIFFENING = {"cortex_stiffness", "cortex_strength"}   # in-specimen effects that stiffen the curve
 
 
-# What is true of each candidate's parameters in a planted case: its planted size, else the value
-# at which the effect is absent (rep["parameters"][key]["absent_at"]).
 def assert_complete(rep):
     for key in ("effect", "parameters", "error_before", "candidates", "base", "leftover", "null_gate",
                 "at_bound", "trigger_force_N", "contact_zero_mm"):

@@ -32,7 +32,7 @@ import numpy as np
 
 from tdem.measure.measured import Specimen
 
-G0 = 9.80665   # m/s^2: an Exponent export gives force in grams-force
+G0 = 9.80665   # m/s^2: an Exponent export gives force in grams-force (not the reader's constant: it is under test)
 
 
 def seated_travel_mm(s_mm, toe_mm):

@@ -434,6 +434,17 @@ def test_the_cortex_sizes_the_data_allow_are_reported_with_what_trades_along_the
         assert "**Not excluded either**" in text and "cortex_stiffness (bond.cortex_stiffness_factor 1 to" in text
 
 
+def _cli_argv(draw: Draw, measured, out):
+    """`tdem loop` on these files as the CLI tests run it: the toe's candidates, the draw's
+    simulations and last bits."""
+    return ["loop", "--scene", SCENE, "--measured", *measured, "--out", str(out), "--set", STOP,
+            *[a for o in draw.last_bits for a in ("--set", o)],
+            "--free", "bond.normal_stiffness_per_area=4.0e7:5.2e7",
+            "--effects", "seating_toe,frame_compliance,cortex_stiffness",
+            "--levels", "bond.cortex_stiffness_factor=4", "--seeds", ",".join(map(str, CENTRE_SEEDS)),
+            "--level-seeds", "2", "--cache", str(draw.cache_dir), "--verify-runs", "0", "--null-replicates", "60"]
+
+
 def test_cli_writes_report_plots_and_a_loadable_scene(sims, tmp_path):
     from tdem.cli import main
     from tdem.scene import load_scene
@@ -441,13 +452,7 @@ def test_cli_writes_report_plots_and_a_loadable_scene(sims, tmp_path):
     files = [str(planted_rig.write_csv(tmp_path / f"toe{i}.csv", s)) for i, s in
              enumerate(_specimens(sims, rig={"toe_mm": PLANTED_TOE_MM}))]
     out = tmp_path / "out"
-    argv = ["loop", "--scene", SCENE, "--measured", *files, "--out", str(out), "--set", STOP,
-            *[a for o in sims.last_bits for a in ("--set", o)],
-            "--free", "bond.normal_stiffness_per_area=4.0e7:5.2e7",
-            "--effects", "seating_toe,frame_compliance,cortex_stiffness",
-            "--levels", "bond.cortex_stiffness_factor=4", "--seeds", ",".join(map(str, CENTRE_SEEDS)), "--level-seeds", "2",
-            "--cache", str(sims.cache_dir), "--verify-runs", "0", "--null-replicates", "60"]
-    assert main(argv) == 0
+    assert main(_cli_argv(sims, files, out)) == 0
     rep = json.loads((out / "loop_report.json").read_text())
     assert_complete(rep)
     assert rep["effect"] == "seating_toe"
@@ -526,13 +531,7 @@ def test_loop_reads_an_instrument_export_with_dwell_pre_travel_and_return_stroke
     out = tmp_path / "out"
     from tdem.cli import main
 
-    argv = ["loop", "--scene", SCENE, "--measured", str(tab), "--out", str(out), "--set", STOP,
-            *[a for o in sims.last_bits for a in ("--set", o)],
-            "--free", "bond.normal_stiffness_per_area=4.0e7:5.2e7",
-            "--effects", "seating_toe,frame_compliance,cortex_stiffness",
-            "--levels", "bond.cortex_stiffness_factor=4", "--seeds", ",".join(map(str, CENTRE_SEEDS)),
-            "--level-seeds", "2", "--cache", str(sims.cache_dir), "--verify-runs", "0", "--null-replicates", "60"]
-    assert main(argv) == 0
+    assert main(_cli_argv(sims, [str(tab)], out)) == 0
     rep = json.loads((out / "loop_report.json").read_text())
     assert sorted(rep["contact_zero_mm"]) == [f"ORSS {i}" for i in range(1, 7)]
     # What the import cut: first contact lies the 1 mm of pre-travel plus that record's own

@@ -201,6 +201,15 @@ def test_null_adds_nothing(rng_seed):
     assert rep["null_gate"]["threshold_delta_chi2"] > 0
 
 
+def independent_repeat(k, plant=None, **run_kw):
+    """Dataset k as a whole new experiment: packings 11 + 6k to 16 + 6k (diameters and noise from
+    rng 100 + k) with ``plant`` (specimens()' planted / rig / gain), and a model of its own (centre
+    seeds 1001 + 20k to 1006 + 20k) with the catalogue's design levels unless ``run_kw`` says;
+    docs/loop_cases/analytic_cases.py's dataset k with --vary-model-seeds."""
+    specs = specimens(seeds=range(11 + 6 * k, 17 + 6 * k), rng_seed=100 + k, **(plant or {}))
+    return run(specs, **{"levels": {}, "seeds": tuple(s + 1000 + 20 * k for s in range(1, 7)), **run_kw}).report
+
+
 def test_null_adds_nothing_in_independent_repeats():
     # issue 15: with nothing planted the loop adds nothing at its level, alpha = 0.05. Eleven
     # repeats of the whole experiment, docs/loop_cases/analytic_cases.py's datasets 0-10 with
@@ -210,9 +219,7 @@ def test_null_adds_nothing_in_independent_repeats():
     # and 4 or more with 0.2 %: at most 3 (dataset 4 adds diameter_scaling, null p 0.033).
     added = []
     for k in range(11):
-        specs = specimens(seeds=range(11 + 6 * k, 17 + 6 * k), rng_seed=100 + k)
-        model_seeds = tuple(s + 1000 + 20 * k for s in range(1, 7))
-        rep = run(specs, levels={}, null_replicates=60, seeds=model_seeds).report
+        rep = independent_repeat(k, null_replicates=60)
         if rep["effect"] is not None:
             added.append((k, rep["effect"]))
     assert len(added) <= 3, added
@@ -314,11 +321,6 @@ def test_binomial_floor_is_the_stated_risk():
 RATE_DATASETS = range(200, 210)
 
 
-def _repeat(k, **kw):
-    specs = specimens(seeds=range(11 + 6 * k, 17 + 6 * k), rng_seed=100 + k, **kw)
-    return run(specs, levels={}, seeds=tuple(s + 1000 + 20 * k for s in range(1, 7))).report
-
-
 # The rates are the ones measured out of sample (docs/loop.md, "Coverage out of sample":
 # datasets 100-139, 10 centre seeds, 60 replicates, the level responses drawn as a t): none
 # reaches the intervals' nominal 95 % (issue 33, item 4, open). A repeat where the effect is not
@@ -338,7 +340,7 @@ def test_a_planted_effect_is_named_and_covered_at_its_rate(effect, key, truth, p
     # probability under 1 %.
     hits, log = 0, []
     for k in RATE_DATASETS:
-        rep = _repeat(k, **plant)
+        rep = independent_repeat(k, plant)
         ok = rep["effect"] == effect and rp.covers(rep["parameters"][key]["interval"]["range"], truth)
         hits += ok
         log.append((k, rep["effect"], rep["parameters"].get(key, {}).get("interval")))
@@ -405,9 +407,8 @@ def test_planted_strength_scatter_rarely_leaves_a_false_second_effect_with_the_c
     # 0.049, a coin at the level, where with one level it was far below).
     second = []
     for k in RATE_DATASETS:
-        specs = specimens(planted=["bond.strength_scatter=0.3"], seeds=range(11 + 6 * k, 17 + 6 * k), rng_seed=100 + k)
-        rep = run(specs, levels={"bond.cortex_stiffness_factor": (4.0,)},
-                  seeds=tuple(s + 1000 + 20 * k for s in range(1, 7))).report
+        rep = independent_repeat(k, {"planted": ["bond.strength_scatter=0.3"]},
+                                 levels={"bond.cortex_stiffness_factor": (4.0,)})
         if rep["second_effect"]:
             second.append((k, rep["second_effect"]["name"]))
     assert len(second) <= 3, second

@@ -5,6 +5,8 @@ ensembles and the loop do not. The split run computes the serial kernel's bits
 (tests/test_orss_compression.py, test_split_run_on_two_cpu_workers_computes_the_serial_bits), so
 the default changes how fast a run goes, never what it computes.
 """
+import dataclasses
+import os
 from types import SimpleNamespace
 
 import numpy as np
@@ -54,8 +56,6 @@ def test_what_keeps_a_run_on_the_automatic_kernel(owned, monkeypatch):
 
 def test_busy_cores_reads_the_machine():
     busy = runtime.busy_cores(0.05)
-    import os
-
     assert 0.0 <= busy <= (os.cpu_count() or 1) + 1e-9
 
 
@@ -68,8 +68,6 @@ def test_the_cli_run_claims_the_machine_and_the_engine_splits_it(owned, taichi_c
     side = 8                                    # 512 spheres, 3 mm apart: no contacts
     g = np.arange(side) * 3e-3
     pos = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3)
-    import dataclasses
-
     scene = particle_scene(pos, np.full(len(pos), 1e-3), dt=1e-6, duration=1e-5)
     scene = dataclasses.replace(scene, simulation=dataclasses.replace(scene.simulation, particle_order="spatial"))
     sim = Simulation(scene)

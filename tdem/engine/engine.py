@@ -33,10 +33,10 @@ SERIAL_BELOW_PARTICLES = 12_000
 # claim_machine) is split between the cores when its spheres are numbered along a space-filling
 # curve (simulation.particle_order = "spatial", as the shipped stalk scenes set it) and its scene
 # leaves simulation.cpu_workers (and serial_below_particles) unset, from this many particles on
-# (docs/benchmarks.md, section 0b). Never
-# in sweeps, ensembles or the loop, whose worker processes share the cores: a split run's workers
-# meet at spin barriers, which wait whenever another process holds one of their cores. The split
-# run computes the serial kernel's bits (tests/test_orss_compression.py), so it changes no result.
+# (docs/benchmarks.md, section 0b). Never in sweeps, ensembles or the loop, whose worker processes
+# share the cores: a split run's workers meet at spin barriers, which wait whenever another
+# process holds one of their cores. The split run computes the serial kernel's bits
+# (tests/test_orss_compression.py), so it changes no result.
 SPLIT_FROM_PARTICLES = 500
 AUTO_SPLIT_ENV = "TDEM_AUTO_SPLIT"   # "0": never split automatically (the test suite's two workers share the cores)
 _owns_machine = False
@@ -59,7 +59,7 @@ def automatic_split_workers(model: Model, particles: int, replicas: int, threads
     # the workers split the spheres by index: in the builder's numbering (a cortex ring, then a
     # random pith) each worker's spheres lie all over the stalk, and the split coarse stalk ran
     # 0.81x its one-thread speed; numbered along a space-filling curve, 1.89x (docs/benchmarks.md)
-    if (getattr(model.assembly, "info", None) or {}).get("particle_order") != "spatial":
+    if model.assembly.info.get("particle_order") != "spatial":
         return 0
     from tdem.engine.runtime import busy_cores
 

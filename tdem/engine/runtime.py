@@ -126,23 +126,9 @@ def device_name() -> str:
 
 def busy_cores(interval_s: float = 0.1) -> float:
     """How many cores other work keeps busy now: the non-idle share of all CPUs over
-    ``interval_s`` (this process sleeps meanwhile) times their count, from /proc/stat; 0.0 where
-    there is no /proc/stat. The 1-minute load average would say a core is busy for a minute
-    after a benchmark's other code or the user's last run has finished."""
-    def sample():
-        with open("/proc/stat") as fh:
-            cpu = [float(x) for x in fh.readline().split()[1:]]
-        return sum(cpu), cpu[3] + (cpu[4] if len(cpu) > 4 else 0.0)   # total, idle + iowait
+    ``interval_s`` (this process sleeps meanwhile) times their count. psutil (a dependency of
+    dask distributed) reads it on every platform. The 1-minute load average would say a core is
+    busy for a minute after a benchmark's other code or the user's last run has finished."""
+    import psutil
 
-    import time
-
-    try:
-        t0, i0 = sample()
-        time.sleep(interval_s)
-        t1, i1 = sample()
-    except (OSError, ValueError, IndexError):
-        return 0.0
-    if t1 <= t0:
-        return 0.0
-    return (1.0 - (i1 - i0) / (t1 - t0)) * (os.cpu_count() or 1)
-
+    return psutil.cpu_percent(interval=interval_s) / 100.0 * (psutil.cpu_count() or 1)
